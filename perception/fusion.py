@@ -30,7 +30,7 @@ from perception.blur import BlurCheck, BlurOptions
 from perception.disparity import DisparityResult, MatchOptions, match_object, rectification
 from perception.fis import FisOptions, SugenoFis
 from perception.knn import KnnOptions, XyzTable
-from perception.size_depth import SizeDepthResult, SizeOptions, size_depth
+from perception.size_depth import SizeDepthResult, SizeOptions, outline_centre, size_depth
 from perception.types import Detection, StereoPair, Target
 
 Cue = Literal["size", "disparity"]
@@ -51,6 +51,8 @@ class FusedOptions(BaseModel):
     max_offset_mm: float = Field(3.5, gt=0.0, description="|depth - layer| beyond this: ambiguous")
     max_centre_shift_px: float = Field(6.0, gt=0.0, description="failed size fit whose outline is this far from "
                                        "the region's centroid: ambiguous (the region is not one cover)")
+    max_centre_error_mm: float = Field(1.0, gt=0.0, description="a top-face centre placed from a failed size fit "
+                                       "with more uncertainty than this: ambiguous")
     fis_check: Literal["off", "record", "veto"] = "record"
     knn_check: bool = True
     blur_check: bool = True
@@ -154,16 +156,8 @@ class FusedLayerEstimator:
                 cues["disparity"] = dr.to_dict()
                 if dr.ok:
                     est.append(("disparity", dr.depth_mm, dr.depth_sigma_mm))
-            centre = sz.center_px if sz.ok else det.centroid_px
             bad_region = ("it overlaps another detection: the split of touching objects is uncertain"
                           if det.extras.get("conflict") else "")
-            if (not sz.ok and all(map(math.isfinite, sz.center_px))
-                    and math.dist(sz.center_px, det.centroid_px) > o.max_centre_shift_px):
-                # the region is not one cover's (a wrong piece of touching covers): its centroid
-                # would put the fingers off the part; skip rather than guess (but keep a depth,
-                # so the planner still keeps the fingers clear of it)
-                bad_region = (f"the region's centroid is {math.dist(sz.center_px, det.centroid_px):.0f} px from "
-                              f"the top face found in it ({sz.reason})")
             if not est or (o.require_all_cues and len(est) < len(o.cues)):
                 missing = sorted(set(o.cues) - {e[0] for e in est})
                 xyz0: tuple[float, ...]
@@ -179,6 +173,10 @@ class FusedLayerEstimator:
             z = float(np.sum(wts * [e[1] for e in est]) / wts.sum())
             sig = float(1.0 / math.sqrt(wts.sum()))
             cues["fused"] = {"depth_mm": round(z, 3), "sigma_mm": round(sig, 3)}
+            centre, why = self._centre(det, sz, z, cam)
+            bad_region = bad_region or why
+            if why:
+                cues["centre"] = {"reason": why}
             p_raw = cam.backproject(np.array([centre]), z)[0]
             xyz_raw = (float(p_raw[0]), float(p_raw[1]), float(p_raw[2]))
             if bad_region:
@@ -218,6 +216,32 @@ class FusedLayerEstimator:
             xyz = tuple(float(v) for v in cam.backproject(np.array([centre]), top)[0])
             out.append(Target(det, top, layer, xyz, False, "", cues))  # type: ignore[arg-type]
         return out
+
+    def _centre(self, det: Detection, sz: SizeDepthResult, z: float, cam: Any) -> tuple[tuple[float, float], str]:
+        """Where the fingers go (distorted pixels), or the region's centroid and why not.
+
+        A good size fit gives the top face's centre. Otherwise the sides it found place the top
+        face at the fused depth (:func:`perception.size_depth.outline_centre`); the region's
+        centroid (wall sliver, occlusion by a taller neighbour: millimetres off) is never used
+        for a pinch. A centre far from the region's centroid means the region is not one cover
+        (a wrong piece of touching covers).
+        """
+        o = self.opt
+        if sz.ok:
+            c = sz.center_px
+        else:
+            got, err, why = outline_centre(sz, z, cam, o.size)
+            if got is None:
+                return det.centroid_px, f"the pinch centre is uncertain: {why} ({sz.reason})"
+            if err > o.max_centre_error_mm:
+                return det.centroid_px, (f"the pinch centre is uncertain by {err:.1f} mm: the top face's outline "
+                                         f"does not fit the known size ({sz.reason})")
+            c = got
+        shift = math.dist(c, det.centroid_px)
+        if shift > o.max_centre_shift_px:
+            return det.centroid_px, (f"the region's centroid is {shift:.0f} px from the top face found in it "
+                                     f"({sz.reason or 'size fit ok'})")
+        return c, ""
 
     def _fis(self, pair: StereoPair, targets: list[Detection], sizes: dict[int, SizeDepthResult]) -> dict[int, Any]:
         """FIS on the first four targets' region perimeters (the paper's inputs), per target."""

@@ -209,11 +209,14 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
     if res1 is None:
         return _fail("no edge on side 0")
     pts_all, rows_all = res1
-    side_pts: list[np.ndarray] = []
+    side_pts: list[np.ndarray | None] = []
+    missing: list[str] = []
     for k in range(4):
         pts = pts_all[side_all[rows_all] == k]
         if len(pts) < o.min_points_per_side:
-            return _fail(f"no edge on side {k}")
+            side_pts.append(None)
+            missing.append(f"no edge on side {k}")
+            continue
         nvec = normals[k][0]
         c_line, n_line, _, _ = _fit_line(pts)
         if n_line @ nvec < 0:
@@ -222,19 +225,33 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
         base = c_line + (bases[k] - c_line) @ t_line[:, None] * t_line  # the same span, on the fitted line
         pts2 = _edge_points(roi, base, n_line, o, contrast, aggregate=True, search_px=o.edge_search_px)
         if pts2 is None or len(pts2) < o.min_points_per_side:
-            return _fail(f"too few edge points on side {k}")
+            side_pts.append(None)
+            missing.append(f"too few edge points on side {k}")
+            continue
         side_pts.append(pts2 + [rx0, ry0])
     # lines in normalised (undistorted) coordinates: n . x = a with n pointing out of the face
     # one undistortion call for the centre and all four sides (it is iterative; calls cost)
-    und = camera.undistort_pixels(np.vstack([(centre + [rx0, ry0])[None], *side_pts]))
+    found = [p for p in side_pts if p is not None]
+    und = camera.undistort_pixels(np.vstack([(centre + [rx0, ry0])[None], *found]))
     centre_img = und[0]
-    splits = np.cumsum([1] + [len(p) for p in side_pts])
-    fits = []
+    splits = np.cumsum([1] + [len(p) for p in found])
+    fits_or_none: list[tuple[np.ndarray, float, float, int] | None] = []
+    j = 0
     for k in range(4):
-        cpt, n, sd, cnt_k = _fit_line(und[splits[k]:splits[k + 1]])
+        if side_pts[k] is None:
+            fits_or_none.append(None)
+            continue
+        cpt, n, sd, cnt_k = _fit_line(und[splits[j]:splits[j + 1]])
+        j += 1
         if (cpt - centre_img) @ n < 0:
             n = -n
-        fits.append((n, float(n @ cpt), sd, cnt_k))
+        fits_or_none.append((n, float(n @ cpt), sd, cnt_k))
+    lines = [None if f is None else (f[0], f[1]) for f in fits_or_none]
+    if missing:
+        # the depth needs both pairs of sides; the sides found still place the top face once
+        # the depth is known from another cue (see :func:`outline_centre`)
+        return _fail(missing[0], roi_xy=(rx0, ry0), extras={"lines": lines})
+    fits = [f for f in fits_or_none if f is not None]
     f_scale = float(camera.fx)
     floor = o.sigma_floor_px / f_scale
     sigs = [math.sqrt(fits[i][2] ** 2 / fits[i][3] + fits[j][2] ** 2 / fits[j][3] + 2 * floor**2)
@@ -279,11 +296,58 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
         ok, float(z), float(sz), (float(ctr_px[0]), float(ctr_px[1])), corners_px,
         d_long * f_scale, d_short * f_scale, float(z_l), float(z_w), float(angle), top, (rx0, ry0),
         "" if ok else f"the two sizes disagree ({z_l:.1f} vs {z_w:.1f} mm)",
-        {"mismatch_sigma": float(mismatch), "points": [len(p) for p in side_pts],
+        {"mismatch_sigma": float(mismatch), "points": [len(p) for p in found],
          "centre_norm": (float(centre_n[0]), float(centre_n[1])), "mode": o.mode,
          "offsets_silhouette": [round(v, 6) for v in offsets_sil], "offsets": [round(v, 6) for v in offsets],
-         "normals": [[round(float(v), 5) for v in f[0]] for f in fits]},
+         "normals": [[round(float(v), 5) for v in f[0]] for f in fits], "lines": lines},
     )
+
+
+def outline_centre(result: SizeDepthResult, depth_mm: float, camera: CameraModel,
+                   options: SizeOptions | None = None) -> tuple[tuple[float, float] | None, float, str]:
+    """The top face's centre from the sides the fit found, given its depth from another cue.
+
+    For a fit that gave no depth of its own (a side not found, e.g. hidden by a taller
+    neighbour, or the two sizes disagreeing) the region's centroid is no substitute: it includes
+    the wall sliver and any occlusion, millimetres off. Per axis: with both sides, the midpoint,
+    and the gap's difference from the known size at ``depth_mm`` bounds the error (half of it);
+    with one side, that side moved inwards by half the known size. Returns (centre in distorted
+    pixels or None, the bound in mm, reason when None).
+    """
+    o = options or SizeOptions()
+    lines = result.extras.get("lines")
+    if not lines or not math.isfinite(depth_mm) or depth_mm <= 0:
+        return None, math.inf, "no sides of the top face found"
+    axes = [(lines[0], lines[2]), (lines[1], lines[3])]
+    if any(a is None and b is None for a, b in axes):
+        return None, math.inf, "two opposite sides of the top face not found"
+    gaps = [a[1] + b[1] if a is not None and b is not None else None for a, b in axes]
+    dims = sorted((o.length_mm, o.width_mm), reverse=True)
+    if gaps[0] is not None and gaps[1] is not None:
+        long_i = 0 if gaps[0] > gaps[1] else 1
+    else:  # one complete pair: its gap says which size it is
+        k = 0 if gaps[0] is not None else 1
+        g_mm = float(gaps[k]) * depth_mm  # type: ignore[arg-type]
+        long_i = k if abs(g_mm - dims[0]) < abs(g_mm - dims[1]) else 1 - k
+    rows, rhs = [], []
+    err = 0.0
+    for i, (a, b) in enumerate(axes):
+        half = 0.5 * (dims[0] if i == long_i else dims[1]) / depth_mm
+        if a is not None and b is not None:
+            # n_a . x = a_a, n_b . x = a_b with n_b ~ -n_a: the mid-line n . x = (a_a - a_b) / 2
+            rows.append(0.5 * (a[0] - b[0]))
+            rhs.append(0.5 * (a[1] - b[1]))
+            err = max(err, 0.5 * abs((a[1] + b[1]) * depth_mm - 2 * half * depth_mm))
+        else:
+            n, off = (a if a is not None else b)  # type: ignore[misc]
+            rows.append(n)
+            rhs.append(off - half)
+    m = np.vstack(rows)
+    if abs(np.linalg.det(m)) < 0.5:  # the sides must be roughly perpendicular
+        return None, math.inf, "top-face sides not perpendicular"
+    c_n = np.linalg.solve(m, np.asarray(rhs))
+    c_px = _project_n(camera, c_n[None])[0]
+    return (float(c_px[0]), float(c_px[1])), float(err), ""
 
 
 def _edge_points(roi: np.ndarray, base: np.ndarray, nvec: np.ndarray, o: SizeOptions, contrast: float, *,

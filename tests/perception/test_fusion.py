@@ -109,12 +109,13 @@ def test_a_failed_size_fit_far_from_the_region_centroid_makes_the_target_ambiguo
     import perception.fusion as fusion
     from perception.size_depth import SizeDepthResult
 
-    pair, va, _ = synthetic_pair(OBJS[:1], displacement_mm=(40.0, 0.0, 0.0), seed=13)
+    pair, va, _ = synthetic_pair([SynthObject(0.0, 0.0, 3, 10.0)], displacement_mm=(40.0, 0.0, 0.0), seed=13)
     det = detection_from_mask(va.masks[0], TARGET, 0.99)
     c = det.centroid_px
     monkeypatch.setattr(fusion, "size_depth", lambda *a, **k: SizeDepthResult(
         False, 300.0, 1.0, (c[0], c[1] + 12.0), reason="the two sizes disagree"))
     t = FusedLayerEstimator().estimate(pair, [det])[0]
+    assert t.cues["disparity"]["ok"], t.cues["disparity"]  # a depth, but no top face to pinch at
     assert t.ambiguous and t.layer is None and "top face" in t.reason
 
 
@@ -126,3 +127,17 @@ def test_overlapping_detections_are_skipped_but_keep_a_depth_for_the_planner():
     assert out[0].ambiguous and out[0].layer is None and "overlaps" in out[0].reason
     assert math.isfinite(out[0].depth_mm) and all(map(math.isfinite, out[0].xyz_cam_mm))
     assert not out[1].ambiguous and out[1].layer == OBJS[1].layer
+
+
+def test_a_cover_with_a_hidden_side_is_picked_at_its_top_face_not_its_region_centroid():
+    o = SynthObject(10.0, 20.0, 3, 0.0)
+    pair, va, _ = synthetic_pair([o], displacement_mm=(40.0, 0.0, 0.0), seed=15)
+    ys, xs = np.nonzero(va.masks[0])
+    img = pair.image_a.copy()
+    img[ys.max() - 2:ys.max() + 14, xs.min() - 10:xs.max() + 10] = 190.0  # the +y side has no step
+    pair = type(pair)(**{**pair.__dict__, "image_a": img})
+    t = FusedLayerEstimator().estimate(pair, [detection_from_mask(va.masks[0], TARGET, 0.99)])[0]
+    assert t.cues["size"]["ok"] is False
+    assert not t.ambiguous and t.layer == 3, t.reason
+    assert t.xyz_cam_mm[0] == pytest.approx(o.x_mm, abs=0.7)
+    assert t.xyz_cam_mm[1] == pytest.approx(o.y_mm, abs=0.7)

@@ -54,3 +54,50 @@ def test_a_region_at_the_image_border_is_refused():
 def test_options_reject_unknown_keys():
     with pytest.raises(ValueError):
         SizeOptions.model_validate({"lenght_mm": 53})
+
+
+def _hide_one_side(image, mask, grey=190.0):
+    """Paint the band just outside the cover's +y side in its top-face grey: that side has no
+    step any more (as when a taller neighbour hides it)."""
+    out = image.copy()
+    ys, xs = np.nonzero(mask)
+    y1 = ys.max()
+    out[y1 - 2:y1 + 14, xs.min() - 10:xs.max() + 10] = grey
+    return out
+
+
+def test_a_hidden_side_fails_the_depth_but_the_other_sides_still_place_the_centre():
+    from perception.size_depth import outline_centre
+
+    o = SynthObject(10.0, 20.0, 3, 0.0)
+    pair, va, _ = synthetic_pair([o], seed=8)
+    det = detection_from_mask(va.masks[0], "junction_box_cover", 1.0)
+    image = _hide_one_side(pair.image_a, va.masks[0])
+    r = size_depth(image, det, C920_640)
+    assert not r.ok and "side" in r.reason
+    assert sum(line is None for line in r.extras["lines"]) == 1
+    z = LAYERS_MM[2] - 18.0
+    c, err, why = outline_centre(r, z, C920_640)
+    assert c is not None and why == ""
+    truth = C920_640.project(np.array([[10.0, 20.0, z]]))[0]
+    assert np.hypot(*(np.asarray(c) - truth)) < 1.0  # px: about 0.5 mm here
+    region_centroid = np.asarray(det.centroid_px)  # what was used before: off by the wall/occlusion
+    assert np.hypot(*(region_centroid - truth)) > np.hypot(*(np.asarray(c) - truth))
+
+
+def test_outline_centre_bounds_its_error_by_the_known_size():
+    from perception.size_depth import outline_centre
+
+    o = SynthObject(-30.0, 10.0, 2, 15.0)
+    pair, va, _ = synthetic_pair([o], seed=9)
+    r = size_depth(pair.image_a, detection_from_mask(va.masks[0], "junction_box_cover", 1.0), C920_640)
+    z = LAYERS_MM[1] - 18.0
+    _, err_right, _ = outline_centre(r, z, C920_640)
+    _, err_wrong, _ = outline_centre(r, z * 1.1, C920_640)  # a depth 10 % off: sides 5 mm too far apart
+    assert err_right < 0.5
+    assert err_wrong > 2.0
+    lines = list(r.extras["lines"])
+    lines[0] = lines[2] = None  # both sides of one axis missing: no centre
+    r.extras["lines"] = lines
+    c, err, why = outline_centre(r, z, C920_640)
+    assert c is None and "opposite" in why
