@@ -56,33 +56,41 @@ def _box_mask(shape: tuple[int, int], boxes: Sequence[tuple[float, float, float,
     return mask
 
 
-def sharpness_maps(image: np.ndarray, *, presmooth_sigma_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """The Laplacian and the squared gradient of the (pre-smoothed) grey image: what
+def sharpness_maps(image: np.ndarray, *, presmooth_sigma_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Laplacian and the two gradients of the (pre-smoothed) grey image: what
     :func:`sharpness_ratio` averages; computed once per image when several regions are scored."""
     import cv2
 
     gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-    g: np.ndarray = gray.astype(np.float32)
+    g: np.ndarray = gray if gray.dtype == np.float32 else gray.astype(np.float32)
     if presmooth_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), presmooth_sigma_px)
     lap = cv2.Laplacian(g, cv2.CV_32F, ksize=1)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    return lap, cv2.magnitude(gx, gy) ** 2
+    return lap, gx, gy
 
 
-def ratio_from_maps(lap: np.ndarray, energy: np.ndarray, mask: np.ndarray | None) -> float:
-    """Variance of ``lap`` / mean of ``energy`` over ``mask`` (None = all but the 1-px rim)."""
+def ratio_from_maps(lap: np.ndarray, gx: np.ndarray, gy: np.ndarray, mask: np.ndarray | None) -> float:
+    """Variance of ``lap`` / mean of ``gx^2 + gy^2`` over ``mask`` (None = all but the 1-px rim).
+
+    From first and second moments (``cv2.meanStdDev``, which takes the mask as it is): no
+    squared-gradient image and no boolean gathers, a few times cheaper than the numpy way.
+    """
+    import cv2
+
     if mask is None:
-        lv, ev = lap[1:-1, 1:-1], energy[1:-1, 1:-1]
-        e = float(np.mean(ev))
-        var = float(np.var(lv))
+        lap, gx, gy = lap[1:-1, 1:-1], gx[1:-1, 1:-1], gy[1:-1, 1:-1]
+        m8 = None
     else:
         if not mask.any():
             return 0.0
-        e = float(np.mean(energy[mask]))
-        var = float(lap[mask].var())
-    return var / e if e > 1e-9 else 0.0
+        m8 = mask.view(np.uint8) if mask.dtype == bool else mask
+    _, s_l = cv2.meanStdDev(lap, mask=m8)
+    m_x, s_x = cv2.meanStdDev(gx, mask=m8)
+    m_y, s_y = cv2.meanStdDev(gy, mask=m8)
+    e = float(s_x[0, 0] ** 2 + m_x[0, 0] ** 2 + s_y[0, 0] ** 2 + m_y[0, 0] ** 2)
+    return float(s_l[0, 0] ** 2) / e if e > 1e-9 else 0.0
 
 
 def sharpness_ratio(image: np.ndarray, boxes: Sequence[tuple[float, float, float, float]] | None = None,
@@ -94,8 +102,8 @@ def sharpness_ratio(image: np.ndarray, boxes: Sequence[tuple[float, float, float
     variance of the Laplacian does not (measured on sim renders: sharp pairs 0.42-0.47 under all
     lighting, >= 2 px of motion blur 0.12-0.36; the plain variance overlaps, 37-100 vs 6-49).
     """
-    lap, energy = sharpness_maps(image, presmooth_sigma_px=presmooth_sigma_px)
-    return ratio_from_maps(lap, energy, _box_mask(lap.shape, boxes, margin_px))
+    maps = sharpness_maps(image, presmooth_sigma_px=presmooth_sigma_px)
+    return ratio_from_maps(*maps, _box_mask(maps[0].shape, boxes, margin_px))
 
 
 class BlurOptions(BaseModel):
@@ -142,7 +150,7 @@ class BlurCheck:
         if self.opt.metric == "normalized":  # filter each image once, score its regions from that
             maps = [sharpness_maps(im, presmooth_sigma_px=self.opt.presmooth_sigma_px) for im in images]
             first = ratio_from_maps(*maps[0], _box_mask(maps[0][0].shape, boxes, self.opt.margin_px))
-            whole = tuple(ratio_from_maps(lap, en, None) for lap, en in maps)
+            whole = tuple(ratio_from_maps(*m, None) for m in maps)
         else:
             first = self.score(images[0], boxes)
             whole = tuple(self.score(im) for im in images)

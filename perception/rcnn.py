@@ -303,18 +303,69 @@ def region_aspect(p: Proposal) -> float:
     return max(w, h) / max(1e-6, min(w, h))
 
 
-def resolve_nesting(props: list[Proposal], items: list[Any], shape_ok: list[bool] | None = None) -> list[Any]:
+def _cover_fraction(region: Proposal, pieces: list[Proposal]) -> float:
+    """Fraction of ``region`` covered by the union of ``pieces``."""
+    x0, y0, x1, y1 = region.bbox()
+    cover = np.zeros(region.roi.shape, bool)
+    for q in pieces:
+        qx0, qy0, qx1, qy1 = q.bbox()
+        sx0, sy0, sx1, sy1 = max(x0, qx0), max(y0, qy0), min(x1, qx1), min(y1, qy1)
+        if sx1 > sx0 and sy1 > sy0:
+            cover[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] |= q.roi[sy0 - qy0:sy1 - qy0, sx0 - qx0:sx1 - qx0]
+    return np.count_nonzero(cover & region.roi) / float(max(1, region.area))
+
+
+def _best_disjoint_pair(region: Proposal, props: list[Proposal], inside: list[int], ok: list[bool]) -> tuple[list[int], float]:
+    """The two disjoint plausible pieces that cover ``region`` (at least 75 %) best, scored by
+    coverage x equality of their areas (touching objects of one kind are of about one size);
+    ([], 0) when no pair covers it."""
+    best: list[int] = []
+    best_score = 0.0
+    cand = [j for j in inside if ok[j]]
+    for a_i, a in enumerate(cand):
+        for b in cand[a_i + 1:]:
+            pa, pb = props[a], props[b]
+            eq = min(pa.area, pb.area) / max(pa.area, pb.area)
+            if eq <= best_score or overlap_of_smaller(pa, pb) >= 0.1:
+                continue
+            cov = _cover_fraction(region, [pa, pb])
+            if cov >= 0.75 and cov * eq > best_score:
+                best, best_score = [a, b], cov * eq
+    return best, best_score
+
+
+def _split_score(region: Proposal, props: list[Proposal], idx: list[int]) -> float:
+    """Coverage x equality of areas of a set of pieces of ``region``."""
+    areas = [props[j].area for j in idx]
+    if len(areas) < 2:
+        return 0.0
+    return _cover_fraction(region, [props[j] for j in idx]) * min(areas) / max(areas)
+
+
+def resolve_nesting(props: list[Proposal], items: list[Any], shape_ok: list[bool] | None = None,
+                    pair_search: list[bool] | None = None) -> list[Any]:
     """Objects on the table do not overlap in the top view, so nested detections are resolved
     before NMS: a region holding two or more disjoint detected pieces of a plausible shape that
     together cover it is a merge of touching objects (the region goes, the pieces stay); a
     region of a plausible shape holding pieces that do not cover it is one object and the pieces
     are its fragments (they go); a region of an implausible shape (``shape_ok`` False: e.g. a
-    cover and a half of its neighbour) holding a piece goes. Order is kept."""
+    cover and a half of its neighbour) holding a piece goes. Order is kept.
+
+    The pieces are chosen greedily, largest first. That can take a piece reaching into the
+    neighbour and so block the right split (two touching blocks stayed one detection); for
+    regions with ``pair_search`` True the best covering disjoint pair is tried when the greedy
+    choice fails. The detector sets it for non-targets only: a wrong split of a block costs
+    nothing (it is never picked, and the pieces stay obstacles), a wrong split of a cover would
+    be a pick at a wrong place."""
     n = len(props)
     areas = [p.area for p in props]
     ok = shape_ok if shape_ok is not None else [True] * n
     drop = [False] * n
-    for i in range(n):
+    chosen = [False] * n  # pieces of a merge: separate objects, never another region's fragments
+    # top-down: the largest region decides first; a region already dropped decides nothing
+    for i in sorted(range(n), key=lambda i: -areas[i]):
+        if drop[i]:
+            continue
         inside = [j for j in range(n) if j != i and areas[j] < 0.8 * areas[i]
                   and _intersection(props[j], props[i]) > 0.8 * areas[j]]
         if not inside:
@@ -325,25 +376,27 @@ def resolve_nesting(props: list[Proposal], items: list[Any], shape_ok: list[bool
         for j in sorted(inside, key=lambda j: -areas[j]):
             if ok[j] and all(overlap_of_smaller(props[j], props[k]) < 0.2 for k in disjoint):
                 disjoint.append(j)
-        if len(disjoint) >= 2:
-            x0, y0, x1, y1 = props[i].bbox()
-            cover = np.zeros(props[i].roi.shape, bool)
-            for j in disjoint:
-                q = props[j]
-                qx0, qy0, qx1, qy1 = q.bbox()
-                sx0, sy0, sx1, sy1 = max(x0, qx0), max(y0, qy0), min(x1, qx1), min(y1, qy1)
-                cover[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] |= q.roi[sy0 - qy0:sy1 - qy0, sx0 - qx0:sx1 - qx0]
-            if np.count_nonzero(cover & props[i].roi) >= 0.75 * areas[i]:
-                drop[i] = True
-                for j in inside:  # alternative cuts overlapping the chosen pieces are fragments
-                    if j not in disjoint:
-                        drop[j] = True
-                continue
+        merged = len(disjoint) >= 2 and _cover_fraction(props[i], [props[j] for j in disjoint]) >= 0.75
+        if pair_search is not None and pair_search[i]:
+            # pieces of the same kind only (pair_search marks the non-targets)
+            pair, score = _best_disjoint_pair(props[i], props, inside,
+                                              [a and b for a, b in zip(ok, pair_search, strict=True)])
+            if pair and (not merged or score > _split_score(props[i], props, disjoint)):
+                disjoint, merged = pair, True
+        if merged:
+            drop[i] = True
+            for j in inside:  # alternative cuts overlapping the chosen pieces are fragments
+                if j in disjoint:
+                    chosen[j] = True
+                elif not chosen[j]:
+                    drop[j] = True
+            continue
         if not ok[i]:
             drop[i] = True
             continue
         for j in inside:
-            drop[j] = True
+            if not chosen[j]:
+                drop[j] = True
     return [it for it, d in zip(items, drop, strict=True) if not d]
 
 
@@ -577,7 +630,8 @@ class RcnnDetector:
             cand.append((float(pr[k]), k, q, i))
         cand.sort(key=lambda c: -c[0])
         all_cand = list(cand)
-        cand = resolve_nesting([c[2] for c in cand], cand)
+        cand = resolve_nesting([c[2] for c in cand], cand,
+                               pair_search=[CLASSES[c[1]] == NON_TARGET for c in cand])
         kept: list[tuple[float, int, Proposal, int]] = []
         for c in cand:
             if all(proposal_iou(c[2], k[2]) < self.opt.nms_iou and overlap_of_smaller(c[2], k[2]) < 0.6

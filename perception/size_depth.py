@@ -132,6 +132,57 @@ def _fit_line(pts: np.ndarray, *, robust: bool = True) -> tuple[np.ndarray, np.n
     return c, n, float(np.std(r, ddof=2) if len(p) > 2 else 0.0), int(len(p))
 
 
+def _group_median(vals: np.ndarray, group: np.ndarray, k: int) -> np.ndarray:
+    """Median of ``vals`` per group 0..k-1 (NaN for an empty group), one sort for all groups."""
+    order = np.lexsort((vals, group))
+    v = vals[order]
+    counts = np.bincount(group, minlength=k)
+    starts = np.cumsum(counts) - counts
+    lo = np.minimum(starts + np.maximum(counts - 1, 0) // 2, max(len(v) - 1, 0))
+    hi = np.minimum(starts + counts // 2, max(len(v) - 1, 0))
+    med = 0.5 * (v[lo] + v[hi]) if len(v) else np.full(k, np.nan)
+    return np.where(counts > 0, med, np.nan)
+
+
+def _moment_lines(pts: np.ndarray, group: np.ndarray, w: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per group: centroid (k x 2) and unit normal (k x 2) of the weighted total-least-squares
+    line, and the weight sum (closed form from second moments, all groups at once)."""
+    cnt = np.bincount(group, weights=w, minlength=k)
+    safe = np.where(cnt > 0, cnt, 1.0)
+    cx = np.bincount(group, weights=w * pts[:, 0], minlength=k) / safe
+    cy = np.bincount(group, weights=w * pts[:, 1], minlength=k) / safe
+    dx, dy = pts[:, 0] - cx[group], pts[:, 1] - cy[group]
+    sxx = np.bincount(group, weights=w * dx * dx, minlength=k)
+    syy = np.bincount(group, weights=w * dy * dy, minlength=k)
+    sxy = np.bincount(group, weights=w * dx * dy, minlength=k)
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # each line's direction (major axis)
+    return np.column_stack([cx, cy]), np.column_stack([-np.sin(theta), np.cos(theta)]), cnt
+
+
+def _fit_lines(pts: np.ndarray, group: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_fit_line` for k groups of points in one go (the per-call overhead of a dozen
+    small numpy operations was most of the fit's time): per group the point on the line, the
+    unit normal, the residual std and the number of points kept (two 3-MAD rejection passes;
+    a pass that would keep fewer than half the points, or 3, is not applied to that group)."""
+    n_all = np.bincount(group, minlength=k)
+    keep = np.ones(len(pts), bool)
+    for _ in range(2):
+        c, n, _ = _moment_lines(pts, group, keep.astype(float), k)
+        r = np.einsum("ij,ij->i", pts - c[group], n[group])
+        kg = group[keep]
+        med = _group_median(r[keep], kg, k)
+        mad = _group_median(np.abs(r[keep] - med[kg]), kg, k) * 1.4826
+        new = np.abs(r - med[group]) <= np.maximum(3.0 * mad, 1e-9)[group]
+        ok_group = np.bincount(group[new], minlength=k) >= np.maximum(3, n_all // 2)
+        keep = np.where(ok_group[group], new, keep)
+    w = keep.astype(float)
+    c, n, cnt = _moment_lines(pts, group, w, k)
+    r = np.einsum("ij,ij->i", pts - c[group], n[group])
+    ss = np.bincount(group, weights=w * r * r, minlength=k)
+    sd = np.sqrt(np.where(cnt > 2, ss / np.maximum(cnt - 2, 1), 0.0))
+    return c, n, sd, cnt.astype(int)
+
+
 def _strong_minima(der: np.ndarray, strength: float) -> list[int]:
     """Indices of the local minima of ``der`` below ``-strength``, in order."""
     return [j for j in range(1, len(der) - 1)
@@ -166,8 +217,9 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
     if region.sum() == 0 or ring.sum() < 10:
         return _fail("empty region")
     inside = roi[region > 0]
-    top_level = float(np.percentile(inside, 90))
-    table_level = float(np.median(roi[ring]))
+    k90 = int(0.9 * (len(inside) - 1))  # the 90th percentile and the median by partition
+    top_level = float(np.partition(inside, k90)[k90])
+    table_level = _median(roi[ring])
     contrast = top_level - table_level
     if contrast < 15.0:
         return _fail(f"too little contrast ({contrast:.0f} grey levels)")
@@ -209,48 +261,52 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
     if res1 is None:
         return _fail("no edge on side 0")
     pts_all, rows_all = res1
-    side_pts: list[np.ndarray | None] = []
-    missing: list[str] = []
-    for k in range(4):
-        pts = pts_all[side_all[rows_all] == k]
-        if len(pts) < o.min_points_per_side:
-            side_pts.append(None)
-            missing.append(f"no edge on side {k}")
-            continue
-        nvec = normals[k][0]
-        c_line, n_line, _, _ = _fit_line(pts)
-        if n_line @ nvec < 0:
-            n_line = -n_line
+    side_of_pt = side_all[rows_all]
+    n1 = np.bincount(side_of_pt, minlength=4)
+    enough = n1 >= o.min_points_per_side
+    missing: dict[int, str] = {k: f"no edge on side {k}" for k in range(4) if not enough[k]}
+    # pass 2 along each side's fitted line, the four sides in one call
+    c1, nl1, _, _ = _fit_lines(pts_all, side_of_pt, 4)
+    bases2, normals2, side2 = [], [], []
+    for k in np.flatnonzero(enough):
+        n_line = nl1[k] if nl1[k] @ normals[k][0] >= 0 else -nl1[k]
         t_line = np.array([-n_line[1], n_line[0]])
-        base = c_line + (bases[k] - c_line) @ t_line[:, None] * t_line  # the same span, on the fitted line
-        pts2 = _edge_points(roi, base, n_line, o, contrast, aggregate=True, search_px=o.edge_search_px)
-        if pts2 is None or len(pts2) < o.min_points_per_side:
-            side_pts.append(None)
-            missing.append(f"too few edge points on side {k}")
-            continue
-        side_pts.append(pts2 + [rx0, ry0])
+        bases2.append(c1[k] + (bases[k] - c1[k]) @ t_line[:, None] * t_line)  # the same span, on the line
+        normals2.append(np.broadcast_to(n_line, (len(bases[k]), 2)))
+        side2.append(np.full(len(bases[k]), k))
+    res2 = None
+    if bases2:
+        g2 = np.concatenate(side2)
+        res2 = _edge_points(roi, np.vstack(bases2), np.vstack(normals2), o, contrast, aggregate=True,
+                            search_px=o.edge_search_px, return_rows=True, groups=g2)
+    pts2_all = np.zeros((0, 2))
+    side2_pt = np.zeros(0, np.intp)
+    if res2 is not None:
+        pts2_all, side2_pt = res2[0], g2[res2[1]]
+    n2 = np.bincount(side2_pt, minlength=4)
+    for k in range(4):
+        if k not in missing and n2[k] < o.min_points_per_side:
+            missing[k] = f"too few edge points on side {k}"
+    found_k = [k for k in range(4) if k not in missing]
     # lines in normalised (undistorted) coordinates: n . x = a with n pointing out of the face
     # one undistortion call for the centre and all four sides (it is iterative; calls cost)
-    found = [p for p in side_pts if p is not None]
-    und = camera.undistort_pixels(np.vstack([(centre + [rx0, ry0])[None], *found]))
+    sel = np.isin(side2_pt, found_k)
+    pts_f, side_f = pts2_all[sel] + [rx0, ry0], side2_pt[sel]
+    side_pts = [pts_f[side_f == k] for k in found_k]
+    und = camera.undistort_pixels(np.vstack([(centre + [rx0, ry0])[None], pts_f]))
     centre_img = und[0]
-    splits = np.cumsum([1] + [len(p) for p in found])
-    fits_or_none: list[tuple[np.ndarray, float, float, int] | None] = []
-    j = 0
-    for k in range(4):
-        if side_pts[k] is None:
-            fits_or_none.append(None)
-            continue
-        cpt, n, sd, cnt_k = _fit_line(und[splits[j]:splits[j + 1]])
-        j += 1
-        if (cpt - centre_img) @ n < 0:
-            n = -n
-        fits_or_none.append((n, float(n @ cpt), sd, cnt_k))
+    fits_or_none: list[tuple[np.ndarray, float, float, int] | None] = [None] * 4
+    if found_k:
+        cu, nu, sdu, cntu = _fit_lines(und[1:], side_f, 4)
+        for k in found_k:
+            n = nu[k] if (cu[k] - centre_img) @ nu[k] >= 0 else -nu[k]
+            fits_or_none[k] = (n, float(n @ cu[k]), float(sdu[k]), int(cntu[k]))
+    found = side_pts
     lines = [None if f is None else (f[0], f[1]) for f in fits_or_none]
     if missing:
         # the depth needs both pairs of sides; the sides found still place the top face once
         # the depth is known from another cue (see :func:`outline_centre`)
-        return _fail(missing[0], roi_xy=(rx0, ry0), extras={"lines": lines})
+        return _fail(missing[min(missing)], roi_xy=(rx0, ry0), extras={"lines": lines})
     fits = [f for f in fits_or_none if f is not None]
     f_scale = float(camera.fx)
     floor = o.sigma_floor_px / f_scale
@@ -286,12 +342,13 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
     # the long side's direction: along the sides of the pair that is d_short apart
     nl = fits[1 - long_i][0]
     angle = (math.degrees(math.atan2(-nl[0], nl[1])) + 90.0) % 180.0 - 90.0
-    corners_px = _project_n(camera, corners_n)
+    # one projection for the corners, the outline (8 points a side: distortion bends it) and the centre
+    t8 = np.arange(8) / 8.0
+    edge_pts = (corners_n[:, None, :] + t8[None, :, None] * (np.roll(corners_n, -1, axis=0) - corners_n)[:, None, :])
+    proj = _project_n(camera, np.vstack([corners_n, edge_pts.reshape(-1, 2), centre_n[None]]))
+    corners_px, outline, ctr_px = proj[:4], proj[4:-1], proj[-1]
     top = np.zeros(roi.shape, np.uint8)
-    outline = _project_n(camera, np.vstack([corners_n[k] + t * (corners_n[(k + 1) % 4] - corners_n[k])
-                                            for k in range(4) for t in np.linspace(0, 1, 8, endpoint=False)]))
     cv2.fillPoly(top, [np.round((outline - [rx0, ry0]) * 16).astype(np.int32)], 255, shift=4)
-    ctr_px = _project_n(camera, centre_n[None])[0]
     return SizeDepthResult(
         ok, float(z), float(sz), (float(ctr_px[0]), float(ctr_px[1])), corners_px,
         d_long * f_scale, d_short * f_scale, float(z_l), float(z_w), float(angle), top, (rx0, ry0),
@@ -351,13 +408,15 @@ def outline_centre(result: SizeDepthResult, depth_mm: float, camera: CameraModel
 
 
 def _edge_points(roi: np.ndarray, base: np.ndarray, nvec: np.ndarray, o: SizeOptions, contrast: float, *,
-                 aggregate: bool, search_px: float, return_rows: bool = False) -> Any:
+                 aggregate: bool, search_px: float, return_rows: bool = False,
+                 groups: np.ndarray | None = None) -> Any:
     """Sub-pixel falling-edge points near ``base`` along ``nvec`` (ROI coordinates).
 
     Which step: ``top_edge`` mode the first strong one going outwards (the top face's own edge),
     ``silhouette`` the last (onto the table). ``aggregate``: locate the step on the profile
-    averaged along the side, then take each point's step nearest to it (within a pixel).
-    Sub-pixel position: the centroid of the step's gradient over +-1 px (a parabola through the
+    averaged along the side, then take each point's step nearest to it (within a pixel); with
+    ``groups`` (one side index per point, sides contiguous) every side is averaged on its own,
+    all in one call. Sub-pixel position: the centroid of the step's gradient over +-1 px (a parabola through the
     peak is quantised on axis-aligned edges: bilinear profiles have a piecewise-constant
     derivative).
     """
@@ -373,12 +432,22 @@ def _edge_points(roi: np.ndarray, base: np.ndarray, nvec: np.ndarray, o: SizeOpt
     win = int(round(1.0 / o.edge_step_px))
     ncol = der.shape[1]
     if aggregate:
-        mins = _strong_minima(np.convolve(der.mean(axis=0), [0.25, 0.5, 0.25], mode="same"), strength)
-        if not mins:
+        grp = np.zeros(len(der), np.intp) if groups is None else groups
+        starts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
+        means = np.add.reduceat(der, starts, axis=0) / np.diff(np.r_[starts, len(der)])[:, None]
+        lo_g = np.full(len(starts), -1)
+        for gi, mean in enumerate(means):
+            mins = _strong_minima(np.convolve(mean, [0.25, 0.5, 0.25], mode="same"), strength)
+            if mins:
+                lo_g[gi] = max(1, (mins[0] if o.mode == "top_edge" else mins[-1]) - win)
+        if (lo_g < 0).all():
             return None
-        e_idx = mins[0] if o.mode == "top_edge" else mins[-1]
-        lo_i, hi_i = max(1, e_idx - win), min(ncol - 1, e_idx + win + 1)
-        i = lo_i + np.argmin(der[:, lo_i:hi_i], axis=1)
+        seg_of = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(der)]))
+        lo_r = lo_g[seg_of]
+        span = np.arange(2 * win + 1)
+        cols_w = np.clip(np.maximum(lo_r, 0)[:, None] + span[None, :], 0, ncol - 2)
+        i = cols_w[np.arange(len(der)), np.argmin(der[np.arange(len(der))[:, None], cols_w], axis=1)]
+        i = np.where(lo_r < 0, 0, i)  # a side with no step on its mean profile: no points
     else:
         sm = cv2.GaussianBlur(der, (5, 1), 0)  # along the profile only
         is_min = np.zeros_like(sm, dtype=bool)

@@ -173,6 +173,32 @@ def test_a_merge_of_two_detected_objects_gives_way_to_the_objects():
     assert resolve_nesting([merged, a, b], ["merged", "a", "b"]) == ["a", "b"]
 
 
+def test_touching_blocks_split_at_the_seam_not_by_the_largest_piece():
+    """Seed 900000000's miss: the largest piece of two touching blocks reached 18 px into the
+    neighbour, so the greedy choice (largest first) paired it with a sliver and the right split
+    was dropped as fragments of it. For non-targets the best covering, most equal pair wins."""
+    from perception.rcnn import resolve_nesting
+
+    merged = _rect_prop(100, 100, 180, 80)
+    too_big, sliver = _rect_prop(100, 100, 108, 80), _rect_prop(210, 100, 70, 80)
+    left, right = _rect_prop(100, 100, 90, 80), _rect_prop(190, 100, 90, 80)
+    props = [merged, too_big, left, right, sliver]
+    names = ["merged", "too_big", "left", "right", "sliver"]
+    assert resolve_nesting(props, names) == ["too_big", "sliver"]  # greedy: the wrong split
+    assert resolve_nesting(props, names, pair_search=[True] * 5) == ["left", "right"]
+
+
+def test_pieces_chosen_for_a_merge_are_not_dropped_as_fragments_of_a_dropped_region():
+    from perception.rcnn import resolve_nesting
+
+    merged = _rect_prop(100, 100, 180, 80)
+    left, right = _rect_prop(100, 100, 90, 80), _rect_prop(190, 100, 90, 80)
+    too_big = _rect_prop(100, 100, 108, 80)  # holds `left`, itself a fragment of the merge
+    got = resolve_nesting([too_big, merged, left, right], ["too_big", "merged", "left", "right"],
+                          pair_search=[True] * 4)
+    assert got == ["left", "right"]
+
+
 def test_fragments_of_one_object_give_way_to_the_object():
     from perception.rcnn import resolve_nesting
 
