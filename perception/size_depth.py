@@ -268,7 +268,7 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
     # pass 2 along each side's fitted line, the four sides in one call
     c1, nl1, _, _ = _fit_lines(pts_all, side_of_pt, 4)
     bases2, normals2, side2 = [], [], []
-    for k in np.flatnonzero(enough):
+    for k in map(int, np.flatnonzero(enough)):
         n_line = nl1[k] if nl1[k] @ normals[k][0] >= 0 else -nl1[k]
         t_line = np.array([-n_line[1], n_line[0]])
         bases2.append(c1[k] + (bases[k] - c1[k]) @ t_line[:, None] * t_line)  # the same span, on the line
