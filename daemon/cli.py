@@ -64,17 +64,68 @@ def cmd_run(args: argparse.Namespace) -> int:
         from daemon.calibrate_run import run_calibration_from_args
 
         return int(run_calibration_from_args(cfg, args, log_dir=log_dir))
+    hook, restore = _run_signal_handlers()
     try:
-        res = run_cell(cfg, seed=args.seed, log_dir=log_dir, max_cycles=args.max_cycles, config_text=text)
+        res = run_cell(cfg, seed=args.seed, log_dir=log_dir, max_cycles=args.max_cycles, config_text=text,
+                       controller_hook=hook)
     except ConfigError as e:  # a device or plug-in section that only its driver can validate
         print(str(e), file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        restore()
     s = res.summary
     s["log_file"] = str(res.log_path) if res.log_path else None
     _print_summary(s)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(s, indent=2) + "\n", encoding="utf-8")
     return EXIT_FAULT if res.final_state is State.FAULT else EXIT_OK
+
+
+def _run_signal_handlers() -> tuple[Any, Any]:
+    """SIGTERM / SIGINT during `monopick run` as in the service: the first finishes the cycle
+    (a held part is placed) and stops, the second stops at once; either way the log is closed.
+
+    The handler only starts a thread that posts to the controller: the main thread may hold the
+    controller queue's lock when the signal arrives. Returns (controller hook, restore)."""
+    import signal
+    import threading
+
+    import structlog
+
+    log = structlog.get_logger("monopick.run")
+    box: dict[str, Any] = {"controller": None, "n": 0}
+
+    def act(n: int = 0, name: str = "") -> None:
+        if name:  # logged here, not in the handler (the main thread may be inside a log write)
+            log.warning("terminate", signal=name, count=n,
+                        action="finish the cycle, then stop" if n == 1 else "stop now")
+        c = box["controller"]
+        if c is None:
+            return
+        if box["n"] == 1:
+            c.finish_then_stop()
+        else:
+            c.post("stop", why="second signal")
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        box["n"] += 1
+        threading.Thread(target=act, args=(box["n"], signal.Signals(signum).name),
+                         name="monopick-signal", daemon=True).start()
+
+    def hook(controller: Any) -> None:
+        box["controller"] = controller
+        if box["n"]:  # a signal before the controller existed
+            act()
+
+    if threading.current_thread() is not threading.main_thread():
+        return hook, lambda: None
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def restore() -> None:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+    return hook, restore
 
 
 def _print_summary(s: dict[str, Any]) -> None:
