@@ -148,7 +148,7 @@ def evaluate(cfg: Any, seeds: list[int], *, blur_probability: float = 0.0,
                 depth_err.append(raw - gz)
             for cue in cue_err:
                 cd = t.cues.get(cue, {}).get("depth_mm")
-                if cd is not None:
+                if cd is not None and math.isfinite(cd):  # a failed cue has no depth (NaN)
                     cue_err[cue].append(cd - gz)
             if t.ambiguous or t.layer is None:
                 layer_ambiguous += 1
