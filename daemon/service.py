@@ -455,9 +455,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logs.configure(cfg.logging.level, _log_format(cfg.logging.format))
     log_dir = Path(args.log_dir) if args.log_dir else default_log_dir()
     try:
+        # probed like `monopick run` does: an existing folder we cannot write to would otherwise
+        # crash the first run (exit 3) and have systemd restart the service, moving the arm again
         log_dir.mkdir(parents=True, exist_ok=True)
+        probe = log_dir / ".monopick-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
     except OSError as e:
-        print(f"monopick serve: log folder {log_dir}: {e}", file=sys.stderr)
+        print(f"monopick serve: log folder {log_dir}: cannot write there ({e.strerror or e})",
+              file=sys.stderr)
         return EXIT_USAGE
     socket_path = Path(args.socket or cfg.service.socket_path or default_socket_path())
     svc = Service(cfg, text, config_path=config_path.resolve(), seed=args.seed, log_dir=log_dir,

@@ -7,7 +7,7 @@ the log file. The harness (tests/faults/) arms them when the controller enters a
   real drivers (``drivers.melfa`` / ``drivers.robotiq`` open their ports through ``open_port``),
   so it works for the ``sim-serial`` daemon as it is wired, and for any test building drivers.
 - :class:`FaultyCamera` wraps any :class:`~drivers.interfaces.Camera`: no frame, a frozen
-  frame, a black frame, heavy blur.
+  image, a stalled stream, a black frame, heavy blur.
 - :class:`FaultyDetector` / :class:`FaultyLayers` wrap the perception plug-ins: an exception,
   zero detections, NaN depth, every target ambiguous.
 - :class:`FullDisk` is a file object that raises ``OSError(ENOSPC)`` once armed (the recorder's
@@ -248,16 +248,18 @@ def faulty_ports() -> Iterator[PortRegistry]:
 
 
 # ---- camera ---------------------------------------------------------------------------------------
-CameraFaultKind = Literal["no_frame", "frozen", "black", "blur"]
+CameraFaultKind = Literal["no_frame", "frozen", "stalled", "black", "blur"]
 
 
 class FaultyCamera:
     """A camera whose frames go wrong once armed (``count`` captures, 0 = until disarmed).
 
     ``no_frame``: the capture times out (a C920 that stopped streaming); ``frozen``: the image
-    of the last good frame again, with a new time stamp and the new pose (a stuck driver
-    buffer); ``black``: all zeros (lens covered, light off); ``blur``: a heavy box blur
-    (vibration, out of focus).
+    of the last good frame again, with a new time stamp and the new pose (a stuck image
+    buffer behind a live time stamp); ``stalled``: the last good frame itself again, its image,
+    time stamp, frame number and pose, at once (a driver handing out its last buffer);
+    ``black``: all zeros (lens covered, light off); ``blur``: a heavy box blur (vibration, out
+    of focus).
     """
 
     def __init__(self, inner: Any, *, blur_px: int = 31) -> None:
@@ -296,8 +298,11 @@ class FaultyCamera:
             self._spent(kind)
             raise DeviceTimeout("camera", f"no frame within {timeout_s:.3g} s (injected); check the "
                                 "USB cable and that no other program holds the camera")
+        if kind == "stalled" and self._last is not None:
+            self._spent(kind)
+            return self._last
         frame = self._inner.capture(timeout_s=timeout_s, not_before_s=not_before_s)
-        if kind is None:
+        if kind is None or kind == "stalled":  # stalled before any good frame: this one is it
             self._last = frame
             return frame
         self._spent(kind)

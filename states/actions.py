@@ -9,7 +9,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.interfaces import Frame, GraspResult
+from drivers.errors import Cancelled, DeviceError
+from drivers.interfaces import Frame, GraspResult, GripperStatus
+from drivers.robotiq import MAJOR_FAULT_MIN
 from perception.geometry import Pose, camera_pose, invert
 from perception.planning import GuardError, PlanParams, check_pose, layer_surfaces_z, plan_pinches
 from perception.types import StereoPair
@@ -50,7 +52,8 @@ def home(ctx: CellContext) -> str:
     """Go to the capture pose and start a new cycle.
 
     After a reset the arm may be anywhere, low and with a part gripped: it first retreats
-    straight up to the capture height, places a part that is still held, and only then goes home.
+    straight up to the capture height, releases a part that is still held over the box (see
+    :func:`_release_at_box`), and only then goes home.
     """
     ctx.counters.cycles += 1
     ctx.cycle = CycleData(cycle=ctx.counters.cycles, started_s=ctx.clock.now())
@@ -60,22 +63,98 @@ def home(ctx: CellContext) -> str:
         _move(ctx, Pose(here.x_mm, here.y_mm, target.z_mm, here.a_deg, here.b_deg, here.c_deg),
               linear=True, what="retreat")
     if ctx.needs_place_after_reset:
-        ctx.needs_place_after_reset = False
-        if ctx.gripper.status(timeout_s=ctx.remaining_s(1.0)).object_held:
-            _move(ctx, Pose(*ctx.config.cycle.place_pose), linear=False, what="place")
-            ctx.gripper.open(ctx.config.cycle.open_width_mm, timeout_s=ctx.remaining_s())
-            ctx.counters.placed += 1
+        _release_at_box(ctx)
     _move(ctx, target, linear=False, what="home")
     return "homed"
+
+
+def _release_at_box(ctx: CellContext) -> None:
+    """Carry a part still gripped after a reset to the box and let it go there.
+
+    A gripper whose fault was left uncleared by :func:`recover` is re-activated here, over the
+    box: a Robotiq activation (rACT 0 -> 1) drives the fingers to their stops, which releases
+    the part, so this is the one place where that is safe. The flags are cleared only once the
+    part is out, so a fault on the way makes the next reset try again.
+    """
+    _move(ctx, Pose(*ctx.config.cycle.place_pose), linear=False, what="place")
+    held = ctx.gripper.status(timeout_s=ctx.remaining_s(1.0)).object_held
+    if ctx.activate_gripper_at_box:
+        if ctx.log is not None:
+            ctx.log.warning("gripper_reactivated_over_box", part_held=held)
+        ctx.gripper.activate(timeout_s=ctx.remaining_s(10.0))
+        ctx.activate_gripper_at_box = False
+    ctx.gripper.open(ctx.config.cycle.open_width_mm, timeout_s=ctx.remaining_s())
+    ctx.needs_place_after_reset = False
+    if held:
+        ctx.counters.placed += 1
+
+
+#: A frame repeating the previous one is taken again once, after this wait (a few frame
+#: periods at 30 fps: a late buffer has been replaced by then, a frozen stream has not).
+FROZEN_RETRY_WAIT_S = 0.1
+#: Keys of ``Frame.exposure`` holding the camera's own frame number or buffer time stamp
+#: (the sim's frame counter, the C920's V4L2 buffer time); they grow with every new exposure.
+FRAME_COUNTER_KEYS = ("frame", "pos_msec")
+
+
+def frame_repeats(new: Frame, old: Frame) -> str | None:
+    """Why ``new`` is not a new exposure after ``old``; None when it is.
+
+    A real sensor never delivers two bit-identical textured images (shot noise), and every
+    capture is exposed after the motion that followed the previous one, so an identical image,
+    a time stamp that did not advance or a camera frame counter that did not grow all mean
+    the camera handed out an old buffer (a frozen stream). Blank images are exempt from the
+    pixel test: two black frames are alike without being the same exposure, and
+    :func:`detect` deals with a blank view.
+    """
+    if new.stamp_s <= old.stamp_s:
+        return f"its time stamp {new.stamp_s:.3f} s is not after the previous frame's {old.stamp_s:.3f} s"
+    for key in FRAME_COUNTER_KEYS:
+        a, b = old.exposure.get(key), new.exposure.get(key)
+        if isinstance(a, int | float) and isinstance(b, int | float) and a > 0 and b <= a:
+            return f"the camera's {key} did not advance ({a} -> {b})"
+    if (new.image.shape == old.image.shape and np.array_equal(new.image, old.image)
+            and float(np.std(new.image)) >= BLANK_STD_DN):
+        return "its image is identical, pixel for pixel, to the previous frame's"
+    return None
+
+
+def _grab(ctx: CellContext, not_before_s: float) -> Frame:
+    frame = ctx.camera.capture(timeout_s=ctx.remaining_s(), not_before_s=not_before_s)
+    if frame.tool_pose is None:
+        frame = type(frame)(frame.image, frame.stamp_s, ctx.robot.pose(timeout_s=ctx.remaining_s(2.0)),
+                            frame.exposure)
+    return frame
+
+
+def _fresh_frame(ctx: CellContext, not_before_s: float) -> Frame:
+    """A frame that is a new exposure: one that repeats the last one is taken again once, and
+    a second repeat is a camera fault (a frozen stream would otherwise feed the stereo step a
+    zero-disparity pair, or a picture of parts already picked)."""
+    frame = _grab(ctx, not_before_s)
+    last = ctx.last_frame
+    why = None if last is None else frame_repeats(frame, last)
+    if why is None:
+        return frame
+    if ctx.log is not None:
+        ctx.log.warning("camera_frame_repeated", reason=why, then="capture again once")
+    if not ctx.clock.sleep(FROZEN_RETRY_WAIT_S, ctx.cancel):
+        raise Cancelled("camera", "capture cancelled")
+    again = _grab(ctx, not_before_s)
+    assert last is not None
+    again_why = frame_repeats(again, last) or frame_repeats(again, frame)
+    if again_why is not None:
+        first = "" if again_why == why else f" (first: {why})"
+        raise DeviceError("camera", f"frozen stream: {again_why}, again after one re-capture{first}; "
+                          "check the USB cable, replug the camera, then reset")
+    return again
 
 
 def capture(ctx: CellContext) -> str:
     """Take one image, exposed after the last motion finished and the camera settled."""
     not_before = ctx.last_motion_done_s + ctx.config.cycle.settle_s
-    frame = ctx.camera.capture(timeout_s=ctx.remaining_s(), not_before_s=not_before)
-    if frame.tool_pose is None:
-        frame = type(frame)(frame.image, frame.stamp_s, ctx.robot.pose(timeout_s=ctx.remaining_s(2.0)),
-                            frame.exposure)
+    frame = _fresh_frame(ctx, not_before)
+    ctx.last_frame = frame
     ctx.cycle.frames.append(frame)
     ctx.recorder.image("/camera/image", frame, cycle=ctx.cycle.cycle)
     return "captured"
@@ -211,14 +290,32 @@ def lift(ctx: CellContext) -> str:
         return "lifted"
     _move(ctx, up, linear=True, what="lift")
     st = ctx.gripper.status(timeout_s=ctx.remaining_s(1.0))
+    _check_gripper_after_lift(st)
     if not st.object_held:
         ctx.cycle.holding = False
         raise PartLost("gripper: the part was lost during Lift (object status no longer contact)")
     return "lifted"
 
 
+def _check_gripper_after_lift(st: GripperStatus) -> None:
+    """A major gripper fault (gFLT >= 0x0D: activation fault, scissor interference, automatic
+    release done) ends the cycle here, in Lift, not at the box: the gripper takes no command
+    until it is re-activated, and the cell must not carry on as if the part were secure.
+    ``holding`` stays as it was, so the reset's recovery re-activates it over the box only."""
+    if st.fault_code < MAJOR_FAULT_MIN:
+        return
+    text = st.fault_text or "major fault"
+    part = "a part still between the fingers" if st.object_held else "the part no longer reported held: check where it is"
+    raise DeviceError("gripper", f"fault 0x{st.fault_code:02X} ({text}) after the Lift, with {part}; "
+                      "the reset re-activates the gripper over the box", code=st.fault_code)
+
+
 class PartLost(RuntimeError):
     """The held part is gone: a fault, the operator must check where it fell."""
+
+
+class RecoveryRefused(DeviceError):
+    """The reset cannot be completed safely as things stand; the message says what to do."""
 
 
 def place(ctx: CellContext) -> str:
@@ -250,18 +347,83 @@ def safe_state(ctx: CellContext) -> None:
 
 
 def recover(ctx: CellContext) -> None:
-    """After an operator reset: clear alarms, re-arm the devices (raises when it cannot)."""
+    """After an operator reset: clear alarms, re-arm the devices (raises when it cannot).
+
+    Re-activating the gripper (what clears a major fault: rACT 0 -> 1) drives the fingers to
+    their stops and so releases whatever they hold. With a part held (the gripper says so, or
+    the cycle believed so when it stopped) that is left to :func:`home`, which first carries the
+    part over the box; if the arm cannot be re-armed to get there, the reset is refused.
+    """
     if not ctx.needs_recovery:
         return None
-    ctx.robot.reset_alarm(timeout_s=ctx.remaining_s(5.0))
-    ctx.robot.servo(True, timeout_s=ctx.remaining_s(5.0))
+    try:
+        ctx.robot.reset_alarm(timeout_s=ctx.remaining_s(5.0))
+        ctx.robot.servo(True, timeout_s=ctx.remaining_s(5.0))
+    except DeviceError as e:
+        st_or_none = _gripper_status_quiet(ctx)
+        if st_or_none is not None and _must_defer(ctx, st_or_none):
+            raise _refused(st_or_none, e) from e
+        raise
     st = ctx.gripper.status(timeout_s=ctx.remaining_s(2.0))
-    if st.fault_code or not st.activated:
+    defer = _must_defer(ctx, st)
+    if defer:
+        try:
+            _require_arm_ready(ctx)
+        except DeviceError as e:
+            raise _refused(st, e) from e
+        if ctx.log is not None:
+            ctx.log.warning("gripper_activation_deferred", gripper=_gripper_state(st),
+                            reason="a part is held: re-activation opens the fingers; done over the box")
+    elif _gripper_needs_activation(st):
         ctx.gripper.activate(timeout_s=ctx.remaining_s(10.0))
+    ctx.activate_gripper_at_box = defer
     ctx.needs_recovery = False
-    ctx.needs_place_after_reset = bool(st.object_held)
+    ctx.needs_place_after_reset = _part_held(ctx, st)
     ctx.cycle = CycleData(cycle=ctx.counters.cycles)
     return None
+
+
+def _gripper_needs_activation(st: GripperStatus) -> bool:
+    return bool(st.fault_code) or not st.activated
+
+
+def _part_held(ctx: CellContext, st: GripperStatus) -> bool:
+    """The gripper reports a part, or the cycle held one when it stopped, or one is still
+    waiting to be put in the box from an earlier reset: when in doubt, go to the box."""
+    return st.object_held or ctx.cycle.holding or ctx.needs_place_after_reset
+
+
+def _must_defer(ctx: CellContext, st: GripperStatus) -> bool:
+    """The gripper needs re-activation while a part is in its fingers."""
+    return _gripper_needs_activation(st) and _part_held(ctx, st)
+
+
+def _gripper_status_quiet(ctx: CellContext) -> GripperStatus | None:
+    try:
+        return ctx.gripper.status(timeout_s=ctx.remaining_s(2.0))
+    except DeviceError:
+        return None
+
+
+def _refused(st: GripperStatus, cause: DeviceError) -> RecoveryRefused:
+    return RecoveryRefused("robot", f"reset refused: the gripper holds a part and needs re-activation "
+                           f"({_gripper_state(st)}), which opens its fingers, so the arm must carry the "
+                           f"part to the box first, but it cannot move ({cause}); make the arm ready "
+                           "(alarm, servo, emergency stop) and reset again")
+
+
+def _require_arm_ready(ctx: CellContext) -> None:
+    """The arm can move now: servo on, no emergency stop, no error held."""
+    rs = ctx.robot.status(timeout_s=ctx.remaining_s(2.0))
+    if rs.estop or not rs.servo_on or rs.error_code:
+        raise DeviceError("robot", f"not ready: servo {'on' if rs.servo_on else 'off'}, emergency stop "
+                          f"{'pressed' if rs.estop else 'released'}, error {rs.error_code} {rs.error_text}".rstrip())
+
+
+def _gripper_state(st: GripperStatus) -> str:
+    if st.fault_code:
+        return f"fault 0x{st.fault_code:02X}" + (f": {st.fault_text}" if st.fault_text else "")
+    return "not activated"
 
 
 ACTIONS: dict[State, Callable[[CellContext], str | None]] = {
@@ -279,4 +441,4 @@ ACTIONS: dict[State, Callable[[CellContext], str | None]] = {
     State.IDLE: recover,
 }
 
-__all__ = ["ACTIONS", "GuardError", "PartLost", "plan_params", "safe_state"]
+__all__ = ["ACTIONS", "GuardError", "PartLost", "RecoveryRefused", "frame_repeats", "plan_params", "safe_state"]

@@ -95,6 +95,9 @@ class CellContext:
     fault_cause: str = ""
     needs_recovery: bool = False
     needs_place_after_reset: bool = False  # a part was still gripped when the operator reset
+    # the gripper needs re-activation, which moves its fingers: done over the box (home after reset)
+    activate_gripper_at_box: bool = False
+    last_frame: Frame | None = None  # the last accepted capture (a frozen camera repeats it)
     on_motion: Callable[[str, Pose], None] | None = None  # hook for tests (motion command audit)
 
     # ------------------------------------------------------------- time budget

@@ -74,6 +74,7 @@ class Scenario:
     drops: int = 0  # parts the fault itself drops (a slip); the safe state must add none
     event: str | None = None  # the outcome event expected into the resting state (idle cases)
     fault_state: str | None = None  # where the fault surfaces, when not in ``state`` itself
+    held: bool = False  # a part must be in the fingers when the cell comes to rest (and end in the box)
 
     @property
     def id(self) -> str:
@@ -99,6 +100,8 @@ class Outcome:
     thread_errors: list[str]
     error_logs: list[str]
     cell_stats: dict[str, int]
+    held_at_rest: int | None = None  # the sim object in the fingers when the cell came to rest
+    placed_ids: tuple[int, ...] = ()  # the sim objects in the box at the end
 
 
 def config_for(sc: Scenario, **overrides: Any) -> Any:
@@ -118,7 +121,7 @@ def config_for(sc: Scenario, **overrides: Any) -> Any:
 def run_scenario(sc: Scenario, log_dir: Path, *, seed: int = 11, recover: bool = True) -> Outcome:
     """Run the daemon with ``sc`` injected; see the module docstring."""
     st: dict[str, Any] = {"armed": None, "rest": None, "rest_state": None, "reset": None,
-                          "placed_after": False, "devices": None, "inj": None}
+                          "placed_after": False, "devices": None, "inj": None, "held": None}
     motions: list[tuple[str, str, int]] = []
     events: list[dict[str, Any]] = []
     thread_errors: list[str] = []
@@ -152,6 +155,7 @@ def run_scenario(sc: Scenario, log_dir: Path, *, seed: int = 11, recover: bool =
             resting = rec["to"] in ("fault", "idle", "stopped")
             if st["rest"] is None and (resting or (sc.expect == "tolerated" and rec["event"] == "placed")):
                 st["rest"], st["rest_state"] = rec["visit"], rec["to"]
+                st["held"] = inj.cell.held_id
                 if not recover:
                     controller.post("stop", why="harness: no recovery")
                     controller.shutdown()
@@ -207,7 +211,8 @@ def run_scenario(sc: Scenario, log_dir: Path, *, seed: int = 11, recover: bool =
     msgs = read_messages(res.log_path)
     cell = st["devices"].sim_cell
     return Outcome(sc, res, res.transitions, motions, st["armed"], st["rest"], st["rest_state"], st["reset"],
-                   st["placed_after"], events, msgs, fired, thread_errors, error_logs, cell.stats.as_dict())
+                   st["placed_after"], events, msgs, fired, thread_errors, error_logs, cell.stats.as_dict(),
+                   st["held"], tuple(o.id for o in cell.placed_objects))
 
 
 def _disarm(inj: Inject) -> None:
@@ -265,6 +270,11 @@ def check(o: Outcome) -> None:
     else:  # tolerated: the cycle went on and placed its part
         assert o.rest_state is None or o.rest_state not in ("fault",), f"expected no fault; {ctx_msg}"
         assert all(r["to"] != "fault" for r in o.transitions), ctx_msg
+    # a part in the fingers when the cell came to rest ends in the box after the recovery (a
+    # re-activation elsewhere would have opened the fingers over the table: counted as a drop)
+    assert not sc.held or o.held_at_rest is not None, f"{sc.id}: no part was held at the fault; {ctx_msg}"
+    if o.held_at_rest is not None:
+        assert o.held_at_rest in o.placed_ids, f"{sc.id}: part {o.held_at_rest}, held at the fault, is not in the box"
     # nothing was dropped by the safe state, nothing hit
     assert o.cell_stats["drops"] == sc.drops, f"{sc.id}: drops {o.cell_stats['drops']} != {sc.drops}"
     assert o.cell_stats["collisions"] == 0, f"{sc.id}: collisions {o.cell_stats['collisions']}"

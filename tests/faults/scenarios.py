@@ -110,10 +110,11 @@ def device_scenarios() -> list[Scenario]:
                         expect="tolerated"))
     for code, expect in GRIPPER_FAULTS.items():
         for state in GRIPPER_STATES:
-            # Lift only reads the object status: a fault raised there surfaces at Place's open
+            # a major fault in Lift is caught there (status after the motion), with the part in the
+            # fingers; the reset re-activates the gripper only over the box, where the part falls
             out.append(Scenario(f"gripper-fault-0x{code:02X}", state, _emu("gripper", "inject_fault", code),
                                 driver="sim-serial", expect=expect, cause="gripper",
-                                fault_state="place" if state == "lift" else None))
+                                held=expect == "fault" and state == "lift"))
     for state in GRIPPER_STATES:
         out += [
             Scenario("gripper-corrupt", state, _emu("gripper", "corrupt_next", 6), driver="sim-serial",
@@ -149,6 +150,9 @@ def vision_scenarios() -> list[Scenario]:
     """The camera and the perception plug-ins."""
     return [
         Scenario("camera-no-frame", "capture", _cam("no_frame"), cause="camera"),
+        # the view after the Shift repeats the one before it: one re-capture, then a camera fault
+        Scenario("camera-frozen", "shift", _cam("frozen"), cause="camera: frozen", fault_state="capture"),
+        Scenario("camera-stalled", "shift", _cam("stalled"), cause="camera: frozen", fault_state="capture"),
         Scenario("camera-black", "capture", _cam("black"), expect="idle", event="blurred"),
         # heavy blur: the detections are not trusted as pickable; it looks again, then gives up
         Scenario("camera-blur", "capture", _cam("blur"), expect="idle", event="unpickable"),
@@ -160,9 +164,8 @@ def vision_scenarios() -> list[Scenario]:
     ]
 
 
-# Known issue, not run: a frozen camera (the view after the Shift is the one before it, no
-# disparity) keeps the run busy past pytest's 300 s timeout; see docs/faults.md.
-KNOWN_ISSUES = [Scenario("camera-frozen", "shift", _cam("frozen"), expect="idle", event="unpickable")]
+# Scenarios that cannot pass yet (none now; camera-frozen was one until frames were checked).
+KNOWN_ISSUES: list[Scenario] = []
 
 ALL = link_scenarios() + device_scenarios() + vision_scenarios()
 _DEFAULT_IDS = {  # one of each family; the rest is `make faults`
