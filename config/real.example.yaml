@@ -90,6 +90,7 @@ cycle:
   min_open_clearance_mm: 4
   pinch_force_pct: 40
   max_recaptures: 3
+  max_empty_pinches: 2                     # pinches on nothing in a row, then a fault
   recapture_after_place: true
   settle_s: 0.3
 

@@ -135,6 +135,8 @@ class CycleSection(_Model):
     finger_length_mm: float = Field(60.0, gt=0, le=300, description="fingertips to palm")
     neighbour_clearance_mm: float = Field(3.0, ge=0.0, le=30.0)
     max_recaptures: int = Field(3, ge=0, le=20, description="re-captures when only ambiguous targets remain")
+    max_empty_pinches: int = Field(2, ge=1, le=20, description="consecutive pinches on nothing before a fault "
+                                   "(the view or the calibration is wrong: looping on it helps nobody)")
     recapture_after_place: bool = True
     speed_pct: float = Field(100.0, gt=0, le=100)
     settle_s: float = Field(0.2, ge=0.0, le=5.0, description="camera settle time after motion")
@@ -195,8 +197,10 @@ class RecorderSection(_Model):
     flush_interval_s: float = Field(1.0, gt=0, le=60)
     queue_size: int = Field(2048, ge=16, le=1_000_000)
     chunk_size_bytes: int = Field(1 << 20, ge=4096, le=1 << 28)
-    rotate_mb: float | None = Field(None, gt=0, le=1_000_000, description="start a new file past this size")
-    rotate_s: float | None = Field(None, gt=0, le=30 * 86400, description="start a new file after this long")
+    # a service runs for weeks: the MCAP writer holds a file's chunk index in memory until the
+    # file is finished, so files are rotated by default (null = never, one file per run)
+    rotate_mb: float | None = Field(1024, gt=0, le=1_000_000, description="start a new file past this size")
+    rotate_s: float | None = Field(3600, gt=0, le=30 * 86400, description="start a new file after this long")
 
 
 class LoggingSection(_Model):

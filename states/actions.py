@@ -268,8 +268,10 @@ def pinch(ctx: CellContext) -> str:
     ctx.cycle.holding = result is GraspResult.HELD
     if ctx.cycle.holding:
         ctx.counters.picks_held += 1
+        ctx.counters.empty_in_a_row = 0
     else:
         ctx.counters.picks_empty += 1
+        ctx.counters.empty_in_a_row += 1
     ctx.recorder.message("/monopick/grasp", {"cycle": ctx.cycle.cycle, "result": result.value,
                                              "plan": pl.to_dict()})
     return "pinched"
@@ -287,6 +289,14 @@ def lift(ctx: CellContext) -> str:
         # closed on nothing: open again on the way out so the fingers are ready and safe
         _move(ctx, up, linear=True, what="lift")
         ctx.gripper.open(ctx.config.cycle.open_width_mm, timeout_s=ctx.remaining_s())
+        n, limit = ctx.counters.empty_in_a_row, ctx.config.cycle.max_empty_pinches
+        if n >= limit:
+            # up and open: a safe place to stop. Every pinch since the last part closed on
+            # nothing: the cell sees parts that are not where it thinks (a stale or wrong view,
+            # hand-eye or layer calibration); another cycle would only repeat it
+            ctx.counters.empty_in_a_row = 0
+            raise EmptyPinches(f"cell: {n} pinches in a row closed on nothing; check the camera view "
+                               "and the hand-eye and layer calibration, then reset")
         return "lifted"
     _move(ctx, up, linear=True, what="lift")
     st = ctx.gripper.status(timeout_s=ctx.remaining_s(1.0))
@@ -312,6 +322,10 @@ def _check_gripper_after_lift(st: GripperStatus) -> None:
 
 class PartLost(RuntimeError):
     """The held part is gone: a fault, the operator must check where it fell."""
+
+
+class EmptyPinches(RuntimeError):
+    """Pinch after pinch found nothing where perception put a part: a fault, not a loop."""
 
 
 class RecoveryRefused(DeviceError):

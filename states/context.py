@@ -55,6 +55,7 @@ class Counters:
     picks_attempted: int = 0
     picks_held: int = 0
     picks_empty: int = 0
+    empty_in_a_row: int = 0  # consecutive pinches that closed on nothing (see lift)
     placed: int = 0
     recaptures: int = 0
     ambiguous_skipped: int = 0

@@ -312,3 +312,31 @@ def test_a_failed_trip_to_the_box_keeps_the_part_pending_for_the_next_reset():
     assert gripper.calls == [] and ctx.activate_gripper_at_box and ctx.needs_place_after_reset
     actions.home(ctx)
     assert gripper.released_at == [PLACE]
+
+
+# ---- pinches that close on nothing ---------------------------------------------------------------
+def test_pinches_on_nothing_in_a_row_fault_in_lift_with_the_arm_up_and_open():
+    limit = CFG.cycle.max_empty_pinches
+    for k in range(1, limit + 1):
+        ctx, gripper = _lifting(held=False)
+        ctx.counters.empty_in_a_row = k
+        if k < limit:
+            assert actions.lift(ctx) == "lifted"
+            continue
+        with pytest.raises(actions.EmptyPinches, match="in a row closed on nothing"):
+            actions.lift(ctx)
+        assert [w for w, _ in ctx.motions] == ["lift"]  # type: ignore[attr-defined]
+        assert gripper.calls[-1].startswith("open")  # raised after the fingers are open and up
+        assert ctx.counters.empty_in_a_row == 0  # a reset starts counting afresh
+
+
+def test_a_held_part_resets_the_count_of_empty_pinches():
+    ctx, gripper = _lifting(held=True)
+    ctx.counters.empty_in_a_row = CFG.cycle.max_empty_pinches - 1
+    p = ctx.cycle.current.pinch  # type: ignore[union-attr]
+    ctx.cycle.current = SimpleNamespace(  # type: ignore[assignment]
+        approach=Pose(p.x_mm, p.y_mm, 150.0, 180.0, 0.0, 0.0), pinch=p, open_width_mm=46.0,
+        surface_z_mm=p.z_mm - 3.0, to_dict=lambda: {})
+    gripper.pinch = lambda **kw: GraspResult.HELD  # type: ignore[method-assign]  # the fake opens empty
+    assert actions.pinch(ctx) == "pinched" and ctx.cycle.holding
+    assert ctx.counters.empty_in_a_row == 0
