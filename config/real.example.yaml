@@ -100,9 +100,12 @@ workspace: {x_mm: [150, 650], y_mm: [-450, 450], z_mm: [-10, 520]}
 deadlines_s: {home: 120, capture: 10, shift: 60, detect: 10, layer: 10, plan: 5, pinch: 120,
               lift: 120, place: 120}
 
+# The shipped detector weights were trained on renders of the simulated cell: before production,
+# check them on real captures (`monopick perceive`, `monopick train-detector --evaluate-only` on
+# labelled images) and retrain if needed; calibrate `layers.options.blur.min_score` on the lens.
 perception:
-  detector: {kind: classical}
-  layers: {kind: size_disparity}
+  detector: {kind: rcnn}
+  layers: {kind: fused}
 
 recorder: {enabled: true, image_encoding: jpeg, flush_interval_s: 1.0}
 logging: {level: info, format: auto}

@@ -66,9 +66,12 @@ workspace: {x_mm: [150, 650], y_mm: [-450, 450], z_mm: [-10, 520]}
 deadlines_s: {home: 30, capture: 5, shift: 15, detect: 10, layer: 10, plan: 5, pinch: 30,
               lift: 20, place: 30}
 
+# the paper's pipeline (docs/perception.md): R-CNN detector (weights in perception/weights/),
+# known size + disparity fused, FIS and kNN checks. The first version: {kind: classical} and
+# {kind: size_disparity}.
 perception:
-  detector: {kind: classical}
-  layers: {kind: size_disparity}
+  detector: {kind: rcnn}
+  layers: {kind: fused}
 
 recorder: {enabled: true, image_encoding: png, flush_interval_s: 1.0}
 logging: {level: info, format: auto}

@@ -28,8 +28,9 @@ def _dark(tmp_path, name="dark.png"):
 
 def _config(tmp_path, detector="{kind: rcnn}", layers="{kind: fused}"):
     text = DEFAULT_CONFIG.read_text()
-    text = text.replace("detector: {kind: classical}", f"detector: {detector}")
-    text = text.replace("layers: {kind: size_disparity}", f"layers: {layers}")
+    assert "detector: {kind: rcnn}" in text and "layers: {kind: fused}" in text
+    text = text.replace("detector: {kind: rcnn}", f"detector: {detector}")
+    text = text.replace("layers: {kind: fused}", f"layers: {layers}")
     p = tmp_path / "c.yaml"
     p.write_text(text)
     return str(p)
