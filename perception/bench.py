@@ -296,6 +296,7 @@ def run_bench(cases: Sequence[BenchCase], chains: Sequence[Chain], *, repeats: i
     alone per target (size, sub-pixel disparity, the paper's block matching) and the blur check.
     """
     from perception.blur import BlurCheck
+    from perception.cv_threads import opencv_single_threaded
     from perception.disparity import dense_object_disparity, match_object
     from perception.size_depth import size_depth
 
@@ -337,13 +338,13 @@ def run_bench(cases: Sequence[BenchCase], chains: Sequence[Chain], *, repeats: i
                     _score(case, targets, tally[c.name], cue_err, c.name)
             if stage_detail and rep == 0:
                 dets = chains[0].detector.detect(pair.image_a) if chains and chains[0].detector is not None else []
-                _timed(lambda p=pair, d=dets: BlurCheck().check([p.image_a, p.image_b], d),  # type: ignore[misc]
-                       detail["blur check / pair"])
-                for d in dets:
-                    if not d.is_target:
-                        continue
-                    _timed(lambda d=d, p=pair: size_depth(p.image_a, d, p.camera), detail["size depth / target"])  # type: ignore[misc]
-                    _timed(lambda d=d, p=pair: match_object(p, d), detail["sub-pixel disparity / target"])  # type: ignore[misc]
+                with opencv_single_threaded():  # the production cues, as the production chain runs them
+                    _timed(lambda p=pair, d=dets: BlurCheck().check([p.image_a, p.image_b], d),  # type: ignore[misc]
+                           detail["blur check / pair"])
+                    for d in (d for d in dets if d.is_target):
+                        _timed(lambda d=d, p=pair: size_depth(p.image_a, d, p.camera), detail["size depth / target"])  # type: ignore[misc]
+                        _timed(lambda d=d, p=pair: match_object(p, d), detail["sub-pixel disparity / target"])  # type: ignore[misc]
+                for d in (d for d in dets if d.is_target):  # the reference with OpenCV's default threads
                     _timed(lambda d=d, p=pair: dense_object_disparity(p, d), detail["block matching (object) / target"])  # type: ignore[misc]
     import os
 

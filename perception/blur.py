@@ -74,23 +74,32 @@ def sharpness_maps(image: np.ndarray, *, presmooth_sigma_px: float = 1.0) -> tup
 def ratio_from_maps(lap: np.ndarray, gx: np.ndarray, gy: np.ndarray, mask: np.ndarray | None) -> float:
     """Variance of ``lap`` / mean of ``gx^2 + gy^2`` over ``mask`` (None = all but the 1-px rim).
 
-    From first and second moments (``cv2.meanStdDev``, which takes the mask as it is): no
-    squared-gradient image and no boolean gathers, a few times cheaper than the numpy way.
+    From first and second moments (``cv2.meanStdDev``): no squared-gradient image and no
+    boolean gathers, a few times cheaper than the numpy way. Over a mask, the moments of the
+    maps multiplied by it (zeros outside) over the whole image, rescaled to the mask's pixel
+    count: the same sums, and three times faster than ``meanStdDev``'s own masked path.
     """
     import cv2
 
     if mask is None:
         lap, gx, gy = lap[1:-1, 1:-1], gx[1:-1, 1:-1], gy[1:-1, 1:-1]
-        m8 = None
-    else:
-        if not mask.any():
-            return 0.0
-        m8 = mask.view(np.uint8) if mask.dtype == bool else mask
-    _, s_l = cv2.meanStdDev(lap, mask=m8)
-    m_x, s_x = cv2.meanStdDev(gx, mask=m8)
-    m_y, s_y = cv2.meanStdDev(gy, mask=m8)
-    e = float(s_x[0, 0] ** 2 + m_x[0, 0] ** 2 + s_y[0, 0] ** 2 + m_y[0, 0] ** 2)
-    return float(s_l[0, 0] ** 2) / e if e > 1e-9 else 0.0
+        m_l, s_l = cv2.meanStdDev(lap)
+        m_x, s_x = cv2.meanStdDev(gx)
+        m_y, s_y = cv2.meanStdDev(gy)
+        e = float(s_x[0, 0] ** 2 + m_x[0, 0] ** 2 + s_y[0, 0] ** 2 + m_y[0, 0] ** 2)
+        return float(s_l[0, 0] ** 2) / e if e > 1e-9 else 0.0
+    n = float(np.count_nonzero(mask))
+    if n == 0:
+        return 0.0
+    mf = mask.astype(np.float32)
+    sums = []  # (sum, sum of squares) over the mask
+    for a in (lap, gx, gy):
+        m, sd = cv2.meanStdDev(cv2.multiply(a, mf))
+        sums.append((float(m[0, 0]) * a.size, (float(sd[0, 0]) ** 2 + float(m[0, 0]) ** 2) * a.size))
+    mean_l = sums[0][0] / n
+    var_l = max(0.0, sums[0][1] / n - mean_l * mean_l)
+    e = (sums[1][1] + sums[2][1]) / n
+    return var_l / e if e > 1e-9 else 0.0
 
 
 def sharpness_ratio(image: np.ndarray, boxes: Sequence[tuple[float, float, float, float]] | None = None,

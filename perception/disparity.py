@@ -348,10 +348,14 @@ def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, templ: np.
     # sums of products as ufunc reductions, not BLAS dot products: OpenBLAS threads a 10 k-element
     # dot, and on two shared cores its spin-waiting made this loop 30 x slower
     wjx, wjy = w * jx, w * jy
-    h = np.array([[np.sum(wjx * jx), np.sum(wjx * jy)], [np.sum(wjx * jy), np.sum(wjy * jy)]])
-    if np.linalg.cond(h) > 1e8:
+    hxx, hxy, hyy = float(np.sum(wjx * jx)), float(np.sum(wjx * jy)), float(np.sum(wjy * jy))
+    h = np.array([[hxx, hxy], [hxy, hyy]])
+    # condition number of the symmetric 2 x 2 Hessian from its eigenvalues (np.linalg.cond runs an SVD)
+    mid, rad = 0.5 * (hxx + hyy), math.hypot(0.5 * (hxx - hyy), hxy)
+    if mid - rad <= 0.0 or (mid + rad) / (mid - rad) > 1e8:
         return s0, float("inf"), 0.0, 0, None
-    h_inv = np.linalg.inv(h)
+    det_h = hxx * hyy - hxy * hxy
+    h_inv = np.array([[hyy, -hxy], [-hxy, hxx]]) / det_h
     t = templ.astype(np.float64)
     t0 = t - np.sum(w * t) / sw
     # J^T W e with e = (b - mean_b) - t0 = J^T W b - mean_b J^T W 1 - J^T W t0: only the first
@@ -362,6 +366,8 @@ def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, templ: np.
     ys = np.arange(ty0, ty0 + th, dtype=float)[:, None]
     s = s0.astype(float).copy()
     iters = 0
+    converged = False
+    mx = my = bw = np.zeros(0)
     for iters in range(1, o.lk_iterations + 1):  # noqa: B007 - the count is reported
         mx, my = rect.grid_maps(cam, tx0 + s[0], ty0 + s[1], tw, th, view="b")
         bw = _remap(gb, mx, my).astype(np.float64)
@@ -369,13 +375,16 @@ def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, templ: np.
         jte = np.array([np.sum(wjx * bw) - mb * sjx, np.sum(wjy * bw) - mb * sjy]) - jt0
         delta = h_inv @ jte
         s -= delta
-        if float(np.hypot(*delta)) < o.lk_tolerance_px:
+        if math.hypot(float(delta[0]), float(delta[1])) < o.lk_tolerance_px:
+            converged = True
             break
-    mx, my = rect.grid_maps(cam, tx0 + s[0], ty0 + s[1], tw, th, view="b")
+    if not converged:  # the residual statistics at the final shift; after convergence the last
+        # warp (less than lk_tolerance_px from it) serves, one resampling fewer per target
+        mx, my = rect.grid_maps(cam, tx0 + s[0], ty0 + s[1], tw, th, view="b")
+        bw = _remap(gb, mx, my).astype(np.float64)
     outside = (w > 0) & ((mx < 0) | (my < 0) | (mx > gb.shape[1] - 1) | (my > gb.shape[0] - 1))
     if outside.any():  # part of the object is not in the second view: no trustworthy match
         return s, float("inf"), 0.0, iters, None
-    bw = _remap(gb, mx, my).astype(np.float64)
     b0 = bw - np.sum(w * bw) / sw
     e = b0 - t0
     dof = max(1.0, sw - 3.0)

@@ -27,10 +27,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from perception.blur import BlurCheck, BlurOptions
+from perception.cv_threads import opencv_single_threaded
 from perception.disparity import DisparityResult, MatchOptions, match_object, rectification
 from perception.fis import FisOptions, SugenoFis
 from perception.knn import KnnOptions, XyzTable
-from perception.size_depth import SizeDepthResult, SizeOptions, outline_centre, size_depth
+from perception.size_depth import SizeDepthResult, SizeOptions, outline_centre, size_depths
 from perception.types import Detection, StereoPair, Target
 
 Cue = Literal["size", "disparity"]
@@ -111,20 +112,28 @@ class FusedLayerEstimator:
         return self._tables[key]
 
     def estimate(self, pair: StereoPair, detections: list[Detection], calib: Any = None) -> list[Target]:
-        """One Target per detection; targets not safely placed are ``ambiguous``."""
+        """One Target per detection; targets not safely placed are ``ambiguous``.
+
+        OpenCV runs on one thread meanwhile (:mod:`perception.cv_threads`: small patches)."""
+        with opencv_single_threaded():
+            return self._estimate(pair, detections)
+
+    def _estimate(self, pair: StereoPair, detections: list[Detection]) -> list[Target]:
         import cv2
 
         from perception.disparity import _gray
 
         o = self.opt
         cam = pair.camera
-        verdict = BlurCheck(o.blur).check([pair.image_a, pair.image_b], detections) if o.blur_check else None
+        grays = (_gray(pair.image_a), _gray(pair.image_b))  # once, for the blur check and the matcher
+        verdict = BlurCheck(o.blur).check(list(grays), detections) if o.blur_check else None
         rect = rectification(cam, pair.displacement_cam_mm, pair.rotation_ab) if "disparity" in o.cues else None
-        grays = (_gray(pair.image_a), _gray(pair.image_b))
         targets = [d for d in detections if d.is_target]
         fis_cues = self._fis(pair, targets, {}) if o.fis_check != "off" else {}
         out: list[Target] = []
-        sizes: dict[int, SizeDepthResult] = {}
+        # known size of every target in one batched call (also gives the top faces for the matcher)
+        sharp = verdict is None or not verdict.blurred
+        sizes = dict(zip(map(id, targets), size_depths(pair.image_a, targets, cam, o.size), strict=True)) if sharp else {}
         for det in detections:
             cues: dict[str, Any] = {}
             if verdict is not None:
@@ -136,8 +145,7 @@ class FusedLayerEstimator:
                 out.append(Target(det, math.nan, None, (math.nan,) * 3, True, verdict.reason, cues))
                 continue
             est: list[tuple[str, float, float]] = []
-            sz = size_depth(pair.image_a, det, cam, o.size)  # also gives the top face for the matcher
-            sizes[id(det)] = sz
+            sz = sizes[id(det)]
             if "size" in o.cues:
                 cues["size"] = sz.to_dict()
                 if sz.ok:
@@ -177,8 +185,9 @@ class FusedLayerEstimator:
             bad_region = bad_region or why
             if why:
                 cues["centre"] = {"reason": why}
-            p_raw = cam.backproject(np.array([centre]), z)[0]
-            xyz_raw = (float(p_raw[0]), float(p_raw[1]), float(p_raw[2]))
+            # the centre's ray once: the raw point, the kNN lookup and the pinch point lie on it
+            ray = cam.undistort_pixels(np.array([centre]))[0]
+            xyz_raw = (float(ray[0] * z), float(ray[1] * z), float(z))
             if bad_region:
                 out.append(Target(det, z, None, xyz_raw, True, bad_region, cues))
                 continue
@@ -197,7 +206,7 @@ class FusedLayerEstimator:
                 cues["fused"]["cues"] = [e[0] for e in est]
                 cues["snap_offset_mm"] = round(off, 3)
             if layer is not None and o.knn_check:
-                kr = self._table(pair).query(centre[0], centre[1], z)
+                kr = self._table(pair).query_point(xyz_raw)
                 cues["knn"] = kr.to_dict()
                 if not kr.ok or kr.layer != layer:
                     reason = (f"kNN table disagrees: layer {kr.layer} at {kr.distance_mm:.1f} mm "
@@ -213,7 +222,7 @@ class FusedLayerEstimator:
                 out.append(Target(det, z, None, xyz_raw, True, reason, cues))
                 continue
             top = float(pair.layer_depths_mm[layer - 1]) - o.height_mm
-            xyz = tuple(float(v) for v in cam.backproject(np.array([centre]), top)[0])
+            xyz = (float(ray[0] * top), float(ray[1] * top), float(top))
             out.append(Target(det, top, layer, xyz, False, "", cues))  # type: ignore[arg-type]
         return out
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import cv2
@@ -116,11 +117,15 @@ def _footprint(target: Target, camera: CameraModel, t_base_cam: np.ndarray, z: f
         return None
     hull = cv2.convexHull(c.astype(np.float32)).reshape(-1, 2)
     n = camera.undistort_pixels(hull)
-    try:
-        pts = np.array([_ray_plane(t_base_cam, v, z)[:2] for v in n])
-    except GuardError:
+    # :func:`_ray_plane` for all hull points at once
+    o = t_base_cam[:3, 3]
+    d = np.column_stack([n, np.ones(len(n))]) @ t_base_cam[:3, :3].T
+    if np.any(np.abs(d[:, 2]) < 1e-9):
         return None
-    return pts
+    s = (z - o[2]) / d[:, 2]
+    if np.any(s <= 0):
+        return None
+    return (o + s[:, None] * d)[:, :2]
 
 
 def _rect(centre: np.ndarray, u: np.ndarray, v: np.ndarray, half_u: float, half_v: float) -> np.ndarray:
@@ -128,19 +133,49 @@ def _rect(centre: np.ndarray, u: np.ndarray, v: np.ndarray, half_u: float, half_
                      for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
 
 
-def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
-    area, _ = cv2.intersectConvexConvex(a.astype(np.float32), cv2.convexHull(b.astype(np.float32)))
+@dataclass(frozen=True)
+class _Convex:
+    """A convex polygon ready for :func:`_overlap`: float32 hull and its bounding box (plain
+    floats: the box test runs for every pad against every neighbour and table cell)."""
+
+    hull: np.ndarray
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+
+    @classmethod
+    def of(cls, poly: np.ndarray, *, hull: bool = True) -> _Convex:
+        """From a polygon's vertices (``hull=False``: already convex and in order, e.g. a pad)."""
+        p32 = poly.astype(np.float32)
+        h = cv2.convexHull(p32).reshape(-1, 2) if hull else p32
+        (x0, y0), (x1, y1) = h.min(axis=0).tolist(), h.max(axis=0).tolist()
+        return cls(h, x0, y0, x1, y1)
+
+
+def _overlap(a: _Convex, b: _Convex) -> bool:
+    """Whether two convex polygons share some area. Boxes apart by more than a micrometre
+    cannot (the exact test is the costly part of planning)."""
+    tol = 1e-3
+    if a.x0 > b.x1 + tol or a.y0 > b.y1 + tol or a.x1 < b.x0 - tol or a.y1 < b.y0 - tol:
+        return False
+    area, _ = cv2.intersectConvexConvex(a.hull, b.hull)
     return area > 0.0
 
 
 def _dilate(poly: np.ndarray, by_mm: float) -> np.ndarray:
-    c = poly.mean(axis=0)
-    out = []
-    for p in poly:
-        r = p - c
-        n = np.linalg.norm(r)
-        out.append(p + (r / n) * by_mm if n > 1e-9 else p)
-    return np.array(out)
+    """Every vertex moved ``by_mm`` away from the vertices' mean (a convex polygon grows)."""
+    r = poly - poly.mean(axis=0)
+    n = np.sqrt(np.sum(r * r, axis=1))
+    far = n > 1e-9
+    return np.where(far[:, None], poly + r / np.where(far, n, 1.0)[:, None] * by_mm, poly)
+
+
+@lru_cache(maxsize=8)
+def _cells(table_cells: tuple[tuple[float, float, float, float, int], ...]) -> tuple[tuple[_Convex, int], ...]:
+    """The table's cells as :class:`_Convex` rectangles with their layer (once per table)."""
+    return tuple((_Convex.of(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)), layer)
+                 for x0, x1, y0, y1, layer in table_cells)
 
 
 def _step_in_the_way(centre: np.ndarray, u: np.ndarray, v: np.ndarray, open_w: float, tip_z: float,
@@ -152,12 +187,12 @@ def _step_in_the_way(centre: np.ndarray, u: np.ndarray, v: np.ndarray, open_w: f
     zones = [(centre + side * v * (open_w / 2.0 + p.finger_thickness_mm / 2.0),
               p.finger_thickness_mm / 2.0, tip_z, "finger pad") for side in (-1.0, 1.0)]
     zones.append((centre, open_w / 2.0 + p.finger_thickness_mm, tip_z + p.finger_length_mm, "palm"))
+    cells = _cells(p.table_cells)
     for c, half_v, z_part, what in zones:
-        poly = _dilate(_rect(c, u, v, half_u, half_v), p.neighbour_clearance_mm)
-        for x0, x1, y0, y1, layer in p.table_cells:
+        poly = _Convex.of(_dilate(_rect(c, u, v, half_u, half_v), p.neighbour_clearance_mm), hull=False)
+        for cell, layer in cells:
             if surfaces[layer - 1] <= z_part:
                 continue
-            cell = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
             if _overlap(poly, cell):
                 return f"{what} would hit the step of layer {layer}"
     return ""
@@ -173,7 +208,7 @@ def plan_pinches(
     plans: list[PinchPlan] = []
     rejected: list[Rejection] = []
     # every object's footprint and top height, for the neighbour check
-    obstacles: list[tuple[int, np.ndarray, float]] = []
+    obstacles: list[tuple[int, _Convex, float]] = []
     for i, t in enumerate(targets):
         if not math.isfinite(t.depth_mm):
             continue
@@ -182,8 +217,8 @@ def plan_pinches(
         else:
             z_top = float(apply(t_base_cam, np.array(t.xyz_cam_mm, dtype=float))[2])
         fp = _footprint(t, camera, t_base_cam, z_top)
-        if fp is not None:
-            obstacles.append((i, fp, z_top))
+        if fp is not None:  # grown by the clearance once, not once per pad that meets it
+            obstacles.append((i, _Convex.of(_dilate(fp, p.neighbour_clearance_mm)), z_top))
     for i, t in enumerate(targets):
         if not t.detection.is_target:
             continue
@@ -215,11 +250,11 @@ def plan_pinches(
         blocked = ""
         for side in (-1.0, 1.0):
             pad_c = centre[:2] + side * v * (open_w / 2.0 + p.finger_thickness_mm / 2.0)
-            pad = _rect(pad_c, u, v, half_u, p.finger_thickness_mm / 2.0)
-            for j, fp, ztop_j in obstacles:
+            pad = _Convex.of(_rect(pad_c, u, v, half_u, p.finger_thickness_mm / 2.0), hull=False)
+            for j, grown, ztop_j in obstacles:
                 if j == i or ztop_j <= tip_z:
                     continue
-                if _overlap(pad, _dilate(fp, p.neighbour_clearance_mm)):
+                if _overlap(pad, grown):
                     blocked = f"finger pad would hit object {j} ({targets[j].detection.class_name})"
                     break
             if blocked:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from perception.cv_threads import opencv_single_threaded
 from perception.orientation import region_props
 from perception.types import NON_TARGET, TARGET, Detection
 
@@ -159,7 +160,9 @@ def propose(image: np.ndarray, options: RcnnOptions | None = None) -> list[Propo
     else:
         _, fg = cv2.threshold(v, o.value_threshold, 255, cv2.THRESH_BINARY)
     fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+    # Grana's block-based labelling: the same labels as the default (Spaghetti) one, but its
+    # statistics pass is 2.5 x faster on a whole frame (0.8 vs 2 ms, one thread)
+    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(fg, 8, cv2.CV_32S, cv2.CCL_GRANA)
     gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     k3 = np.ones((3, 3), np.uint8)
     out: list[Proposal] = []
@@ -488,6 +491,7 @@ def crops(image: np.ndarray, props: list[Proposal] | list[np.ndarray], *, crop_p
     import cv2
 
     h, w = image.shape[:2]
+    bgr = image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8
     out = np.zeros((len(props), crop_px, crop_px, 4), np.float32)
     for i, p in enumerate(props):
         q = p if isinstance(p, Proposal) else Proposal.from_mask(np.asarray(p, bool))
@@ -499,10 +503,17 @@ def crops(image: np.ndarray, props: list[Proposal] | list[np.ndarray], *, crop_p
         wy0 = int(round((by0 + by1) / 2.0 - side / 2.0))
         win = np.zeros((side, side, 4), np.uint8)
         sx0, sy0, sx1, sy1 = max(0, wx0), max(0, wy0), min(w, wx0 + side), min(h, wy0 + side)
-        if sx1 > sx0 and sy1 > sy0:
-            win[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0, :3] = image[sy0:sy1, sx0:sx1]
         rh, rw = q.roi.shape
-        win[by0 - wy0:by0 - wy0 + rh, bx0 - wx0:bx0 - wx0 + rw, 3] = q.roi.view(np.uint8) * 255
+        if bgr:  # whole 4-channel pixels: a numpy copy into 3 of 4 channels was most of a crop's time
+            if sx1 > sx0 and sy1 > sy0:
+                win[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = cv2.cvtColor(image[sy0:sy1, sx0:sx1], cv2.COLOR_BGR2BGRA)
+            alpha = np.zeros((side, side), np.uint8)
+            alpha[by0 - wy0:by0 - wy0 + rh, bx0 - wx0:bx0 - wx0 + rw] = q.roi.view(np.uint8) * 255
+            cv2.insertChannel(alpha, win, 3)
+        else:
+            if sx1 > sx0 and sy1 > sy0:
+                win[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0, :3] = image[sy0:sy1, sx0:sx1]
+            win[by0 - wy0:by0 - wy0 + rh, bx0 - wx0:bx0 - wx0 + rw, 3] = q.roi.view(np.uint8) * 255
         out[i] = cv2.resize(win, (crop_px, crop_px), interpolation=cv2.INTER_AREA)
     out *= 1.0 / 255.0
     return out if layout == "nhwc" else np.ascontiguousarray(out.transpose(0, 3, 1, 2))
@@ -615,7 +626,13 @@ class RcnnDetector:
         return np.concatenate(probs)
 
     def detect(self, image: np.ndarray, *, blurred: bool = False) -> list[Detection]:
-        """Detections above the threshold (0.86 when ``blurred``: the paper's method 3)."""
+        """Detections above the threshold (0.86 when ``blurred``: the paper's method 3).
+
+        OpenCV runs on one thread meanwhile (:mod:`perception.cv_threads`: small images)."""
+        with opencv_single_threaded():
+            return self._detect(image, blurred=blurred)
+
+    def _detect(self, image: np.ndarray, *, blurred: bool) -> list[Detection]:
         if image is None or not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 \
                 or image.dtype != np.uint8:
             raise ValueError("expected an H x W x 3 uint8 BGR image")

@@ -189,12 +189,55 @@ def _strong_minima(der: np.ndarray, strength: float) -> list[int]:
             if der[j] < -strength and der[j] <= der[j - 1] and der[j] < der[j + 1]]
 
 
+@dataclass
+class _Outline:
+    """One target between the batched steps of :func:`size_depths`: its ROI (grey, at
+    ``(rx0, ry0)``), contrast, the minimum-area rectangle's centre (ROI coordinates) and per side
+    the pass-1 base points and outward normal."""
+
+    rx0: int
+    ry0: int
+    roi: np.ndarray
+    contrast: float
+    centre: np.ndarray
+    bases: list[np.ndarray]
+    normals: list[np.ndarray]
+
+
 def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
                options: SizeOptions | None = None) -> SizeDepthResult:
     """Depth of a cover's top face from its known size (see the module docstring)."""
+    return size_depths(image, [det], camera, options)[0]
+
+
+def size_depths(image: np.ndarray, dets: list[Detection], camera: CameraModel,
+                options: SizeOptions | None = None) -> list[SizeDepthResult]:
+    """:func:`size_depth` for several detections of one image, the same results.
+
+    The edge search and the line fits of every side of every target run as one vectorised
+    call each (per target only the ROI's resampling): the per-call overhead of some forty small
+    numpy operations per step, not the work on a few hundred points, was most of the cost.
+    """
+    o = options or SizeOptions()
+    out: list[SizeDepthResult | None] = [None] * len(dets)
+    todo: list[tuple[int, _Outline]] = []
+    for i, det in enumerate(dets):
+        r = _outline(image, det, o)
+        if isinstance(r, SizeDepthResult):
+            out[i] = r
+        else:
+            todo.append((i, r))
+    if todo:
+        for (i, _), res in zip(todo, _fit_outlines([t for _, t in todo], camera, o), strict=True):
+            out[i] = res
+    return [r for r in out if r is not None]
+
+
+def _outline(image: np.ndarray, det: Detection, o: SizeOptions) -> _Outline | SizeDepthResult:
+    """The top face's rough outline (a minimum-area rectangle) and the pass-1 search lines,
+    or the failed result."""
     import cv2
 
-    o = options or SizeOptions()
     hh, ww = image.shape[:2]
     x0, y0, x1, y1 = det.box_px
     m = o.roi_margin_px
@@ -236,12 +279,9 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
     c = max(contours, key=cv2.contourArea)
     box = cv2.boxPoints(cv2.minAreaRect(c)).astype(np.float64)  # 4 x 2 ROI coords, round the box
     centre = box.mean(axis=0)
-    # sub-pixel edge points along each side's outward normal, in two passes: the first per
-    # point along the rectangle's side (the silhouette of a box with a visible wall is a
-    # hexagon, so the rectangle's sides can be a little off), the second along the line fitted
-    # to the first pass, with the profile averaged along the side (low noise)
-    # pass 1 for the four sides in one vectorised call (each point has its own normal)
-    bases, normals, side_of = [], [], []
+    # pass 1 searches along the rectangle's sides (the silhouette of a box with a visible wall
+    # is a hexagon, so the rectangle's sides can be a little off), each point on its side's normal
+    bases, normals = [], []
     for k in range(4):
         a, b = box[k], box[(k + 1) % 4]
         length = float(np.linalg.norm(b - a))
@@ -253,55 +293,109 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
             nvec = -nvec
         ts = np.arange(o.corner_skip * length, (1 - o.corner_skip) * length, 1.0)
         bases.append(a + ts[:, None] * tvec)
-        normals.append(np.broadcast_to(nvec, (len(ts), 2)))
-        side_of.append(np.full(len(ts), k))
-    base_all, nrm_all, side_all = np.vstack(bases), np.vstack(normals), np.concatenate(side_of)
-    res1 = _edge_points(roi, base_all, nrm_all, o, contrast, aggregate=False, search_px=o.edge_search_px + 1.0,
-                        return_rows=True)
-    if res1 is None:
-        return _fail("no edge on side 0")
-    pts_all, rows_all = res1
-    side_of_pt = side_all[rows_all]
-    n1 = np.bincount(side_of_pt, minlength=4)
+        normals.append(nvec)
+    return _Outline(rx0, ry0, roi, contrast, centre, bases, normals)
+
+
+def _fit_outlines(outs: list[_Outline], camera: CameraModel, o: SizeOptions) -> list[SizeDepthResult]:
+    """Sub-pixel edge points of every side in two passes, then the lines in normalised
+    coordinates and the depth, for all targets at once. Side k of target t is group 4 t + k.
+
+    Pass 1 finds each point's own step along its side's normal; pass 2 searches along the line
+    fitted to pass 1, with the profile averaged along the side (low noise)."""
+    nt = len(outs)
+    res: list[SizeDepthResult | None] = [None] * nt
+    # pass 1
+    off1 = _offsets(o.edge_search_px + 1.0, o)
+    prof, base, nrm, grp = [], [], [], []
+    for t, ol in enumerate(outs):
+        b = np.vstack(ol.bases)
+        n = np.vstack([np.broadcast_to(nv, (len(bs), 2)) for bs, nv in zip(ol.bases, ol.normals, strict=True)])
+        prof.append(_profiles(ol.roi, b, n, off1))
+        base.append(b)
+        nrm.append(n)
+        grp.append(np.concatenate([np.full(len(bs), 4 * t + k) for k, bs in enumerate(ol.bases)]))
+    g_all = np.concatenate(grp)
+    con = np.array([ol.contrast for ol in outs])[g_all // 4]
+    pts1, rows1 = _edge_steps(np.vstack(prof), np.vstack(base), np.vstack(nrm), off1, o, con, aggregate=False)
+    g1 = g_all[rows1]
+    n1 = np.bincount(g1, minlength=4 * nt)
+    for t in range(nt):
+        if n1[4 * t:4 * t + 4].sum() == 0:
+            res[t] = _fail("no edge on side 0")
     enough = n1 >= o.min_points_per_side
-    missing: dict[int, str] = {k: f"no edge on side {k}" for k in range(4) if not enough[k]}
-    # pass 2 along each side's fitted line, the four sides in one call
-    c1, nl1, _, _ = _fit_lines(pts_all, side_of_pt, 4)
-    bases2, normals2, side2 = [], [], []
-    for k in map(int, np.flatnonzero(enough)):
-        n_line = nl1[k] if nl1[k] @ normals[k][0] >= 0 else -nl1[k]
-        t_line = np.array([-n_line[1], n_line[0]])
-        bases2.append(c1[k] + (bases[k] - c1[k]) @ t_line[:, None] * t_line)  # the same span, on the line
-        normals2.append(np.broadcast_to(n_line, (len(bases[k]), 2)))
-        side2.append(np.full(len(bases[k]), k))
-    res2 = None
-    if bases2:
-        g2 = np.concatenate(side2)
-        res2 = _edge_points(roi, np.vstack(bases2), np.vstack(normals2), o, contrast, aggregate=True,
-                            search_px=o.edge_search_px, return_rows=True, groups=g2)
-    pts2_all = np.zeros((0, 2))
-    side2_pt = np.zeros(0, np.intp)
-    if res2 is not None:
-        pts2_all, side2_pt = res2[0], g2[res2[1]]
-    n2 = np.bincount(side2_pt, minlength=4)
-    for k in range(4):
-        if k not in missing and n2[k] < o.min_points_per_side:
-            missing[k] = f"too few edge points on side {k}"
-    found_k = [k for k in range(4) if k not in missing]
-    # lines in normalised (undistorted) coordinates: n . x = a with n pointing out of the face
-    # one undistortion call for the centre and all four sides (it is iterative; calls cost)
-    sel = np.isin(side2_pt, found_k)
-    pts_f, side_f = pts2_all[sel] + [rx0, ry0], side2_pt[sel]
-    side_pts = [pts_f[side_f == k] for k in found_k]
-    und = camera.undistort_pixels(np.vstack([(centre + [rx0, ry0])[None], pts_f]))
-    centre_img = und[0]
-    fits_or_none: list[tuple[np.ndarray, float, float, int] | None] = [None] * 4
-    if found_k:
-        cu, nu, sdu, cntu = _fit_lines(und[1:], side_f, 4)
-        for k in found_k:
-            n = nu[k] if (cu[k] - centre_img) @ nu[k] >= 0 else -nu[k]
-            fits_or_none[k] = (n, float(n @ cu[k]), float(sdu[k]), int(cntu[k]))
-    found = side_pts
+    c1, nl1, _, _ = _fit_lines(pts1, g1, 4 * nt)
+    # pass 2 along each side's fitted line
+    off2 = _offsets(o.edge_search_px, o)
+    prof, base, nrm, grp = [], [], [], []
+    for t, ol in enumerate(outs):
+        if res[t] is not None:
+            continue
+        b2, n2l = [], []
+        for k in range(4):
+            g = 4 * t + k
+            if not enough[g]:
+                continue
+            n_line = nl1[g] if nl1[g] @ ol.normals[k] >= 0 else -nl1[g]
+            t_line = np.array([-n_line[1], n_line[0]])
+            b2.append(c1[g] + (ol.bases[k] - c1[g]) @ t_line[:, None] * t_line)  # the same span, on the line
+            n2l.append(np.broadcast_to(n_line, (len(ol.bases[k]), 2)))
+            grp.append(np.full(len(ol.bases[k]), g))
+        if b2:
+            b, n = np.vstack(b2), np.vstack(n2l)
+            prof.append(_profiles(ol.roi, b, n, off2))
+            base.append(b)
+            nrm.append(n)
+    pts2, g2 = np.zeros((0, 2)), np.zeros(0, np.intp)
+    if prof:
+        g_all = np.concatenate(grp)
+        con = np.array([ol.contrast for ol in outs])[g_all // 4]
+        pts2, rows2 = _edge_steps(np.vstack(prof), np.vstack(base), np.vstack(nrm), off2, o, con,
+                                  aggregate=True, groups=g_all)
+        g2 = g_all[rows2]
+    n2 = np.bincount(g2, minlength=4 * nt)
+    # lines in normalised (undistorted) coordinates: n . x = a with n pointing out of the face;
+    # one undistortion call for every target's centre and sides (it is iterative; calls cost)
+    missing: list[dict[int, str]] = []
+    found: list[list[int]] = []
+    use = np.zeros(4 * nt, bool)  # groups whose points go into the final fit
+    alive = [t for t in range(nt) if res[t] is None]
+    for t in range(nt):
+        miss = {k: f"no edge on side {k}" for k in range(4) if not enough[4 * t + k]}
+        for k in range(4):
+            if k not in miss and n2[4 * t + k] < o.min_points_per_side:
+                miss[k] = f"too few edge points on side {k}"
+        missing.append(miss)
+        found.append([k for k in range(4) if k not in miss])
+        if res[t] is None:
+            use[[4 * t + k for k in found[t]]] = True
+    if not alive:
+        return [r for r in res if r is not None]
+    sel = use[g2]
+    g_f = g2[sel]
+    roi_xy = np.array([[ol.rx0, ol.ry0] for ol in outs], float)
+    centres = np.array([outs[t].centre + roi_xy[t] for t in alive])
+    und = camera.undistort_pixels(np.vstack([centres, pts2[sel] + roi_xy[g_f // 4]]))
+    cu, nu, sdu, cntu = _fit_lines(und[len(alive):], g_f, 4 * nt)
+    for ci, t in enumerate(alive):
+        centre_img = und[ci]
+        fits: list[tuple[np.ndarray, float, float, int] | None] = [None] * 4
+        for k in found[t]:
+            g = 4 * t + k
+            n = nu[g] if (cu[g] - centre_img) @ nu[g] >= 0 else -nu[g]
+            fits[k] = (n, float(n @ cu[g]), float(sdu[g]), int(cntu[g]))
+        res[t] = _depth_from_lines(outs[t], fits, missing[t], [int(n2[4 * t + k]) for k in found[t]], camera, o)
+    return [r for r in res if r is not None]
+
+
+def _depth_from_lines(ol: _Outline, fits_or_none: list[tuple[np.ndarray, float, float, int] | None],
+                      missing: dict[int, str], n_points: list[int], camera: CameraModel,
+                      o: SizeOptions) -> SizeDepthResult:
+    """One target's depth, sigma, corners and top-face mask from its four side lines
+    (``n_points``: the final pass's points on each side found)."""
+    import cv2
+
+    rx0, ry0, roi = ol.rx0, ol.ry0, ol.roi
     lines = [None if f is None else (f[0], f[1]) for f in fits_or_none]
     if missing:
         # the depth needs both pairs of sides; the sides found still place the top face once
@@ -353,7 +447,7 @@ def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
         ok, float(z), float(sz), (float(ctr_px[0]), float(ctr_px[1])), corners_px,
         d_long * f_scale, d_short * f_scale, float(z_l), float(z_w), float(angle), top, (rx0, ry0),
         "" if ok else f"the two sizes disagree ({z_l:.1f} vs {z_w:.1f} mm)",
-        {"mismatch_sigma": float(mismatch), "points": [len(p) for p in found],
+        {"mismatch_sigma": float(mismatch), "points": n_points,
          "centre_norm": (float(centre_n[0]), float(centre_n[1])), "mode": o.mode,
          "offsets_silhouette": [round(v, 6) for v in offsets_sil], "offsets": [round(v, 6) for v in offsets],
          "normals": [[round(float(v), 5) for v in f[0]] for f in fits], "lines": lines},
@@ -407,41 +501,53 @@ def outline_centre(result: SizeDepthResult, depth_mm: float, camera: CameraModel
     return (float(c_px[0]), float(c_px[1])), float(err), ""
 
 
-def _edge_points(roi: np.ndarray, base: np.ndarray, nvec: np.ndarray, o: SizeOptions, contrast: float, *,
-                 aggregate: bool, search_px: float, return_rows: bool = False,
-                 groups: np.ndarray | None = None) -> Any:
-    """Sub-pixel falling-edge points near ``base`` along ``nvec`` (ROI coordinates).
+def _offsets(search_px: float, o: SizeOptions) -> np.ndarray:
+    """Sample offsets along a normal, -search_px..search_px in ``edge_step_px`` steps."""
+    return np.arange(-search_px, search_px + 1e-9, o.edge_step_px)
+
+
+def _profiles(roi: np.ndarray, base: np.ndarray, nvec: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """Grey profiles (one row per point) of ``roi`` sampled at ``base + offs * nvec`` (N x 2 each)."""
+    import cv2
+
+    samp = base[:, None, :] + offs[None, :, None] * nvec[:, None, :]
+    return cv2.remap(roi, samp[..., 0].astype(np.float32), samp[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+
+
+def _edge_steps(prof: np.ndarray, base: np.ndarray, nv: np.ndarray, offs: np.ndarray, o: SizeOptions,
+                contrast: np.ndarray, *, aggregate: bool,
+                groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel falling-edge points on the profiles ``prof`` (rows of :func:`_profiles`, taken at
+    ``base`` along ``nv``; ``contrast`` per row). Returns the points and their rows.
 
     Which step: ``top_edge`` mode the first strong one going outwards (the top face's own edge),
     ``silhouette`` the last (onto the table). ``aggregate``: locate the step on the profile
     averaged along the side, then take each point's step nearest to it (within a pixel); with
-    ``groups`` (one side index per point, sides contiguous) every side is averaged on its own,
-    all in one call. Sub-pixel position: the centroid of the step's gradient over +-1 px (a parabola through the
-    peak is quantised on axis-aligned edges: bilinear profiles have a piecewise-constant
-    derivative).
+    ``groups`` (one side index per row, sides contiguous) every side is averaged on its own,
+    all in one call. Sub-pixel position: the centroid of the step's gradient over +-1 px (a
+    parabola through the peak is quantised on axis-aligned edges: bilinear profiles have a
+    piecewise-constant derivative). Rows are independent, so the sides of several targets
+    (each with its own contrast) go through one call.
     """
     import cv2
 
-    offs = np.arange(-search_px, search_px + 1e-9, o.edge_step_px)
-    nv = nvec if nvec.ndim == 2 else nvec[None, :]  # one normal, or one per point
-    samp = base[:, None, :] + offs[None, :, None] * nv[:, None, :]
-    prof = cv2.remap(roi, samp[..., 0].astype(np.float32), samp[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
     der = np.diff(prof, axis=1) / o.edge_step_px  # falling edge: object (bright) -> outside (dark)
     strength = (0.12 if o.mode == "top_edge" else 0.2) * contrast
     win = int(round(1.0 / o.edge_step_px))
     ncol = der.shape[1]
+    none = (np.zeros((0, 2)), np.zeros(0, np.intp))
     if aggregate:
         grp = np.zeros(len(der), np.intp) if groups is None else groups
         starts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
         means = np.add.reduceat(der, starts, axis=0) / np.diff(np.r_[starts, len(der)])[:, None]
         lo_g = np.full(len(starts), -1)
         for gi, mean in enumerate(means):
-            mins = _strong_minima(np.convolve(mean, [0.25, 0.5, 0.25], mode="same"), strength)
+            mins = _strong_minima(np.convolve(mean, [0.25, 0.5, 0.25], mode="same"), float(strength[starts[gi]]))
             if mins:
                 lo_g[gi] = max(1, (mins[0] if o.mode == "top_edge" else mins[-1]) - win)
         if (lo_g < 0).all():
-            return None
+            return none
         seg_of = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(der)]))
         lo_r = lo_g[seg_of]
         span = np.arange(2 * win + 1)
@@ -451,25 +557,25 @@ def _edge_points(roi: np.ndarray, base: np.ndarray, nvec: np.ndarray, o: SizeOpt
     else:
         sm = cv2.GaussianBlur(der, (5, 1), 0)  # along the profile only
         is_min = np.zeros_like(sm, dtype=bool)
-        is_min[:, 1:-1] = (sm[:, 1:-1] <= sm[:, :-2]) & (sm[:, 1:-1] < sm[:, 2:]) & (sm[:, 1:-1] < -strength)
+        is_min[:, 1:-1] = ((sm[:, 1:-1] <= sm[:, :-2]) & (sm[:, 1:-1] < sm[:, 2:])
+                           & (sm[:, 1:-1] < -strength[:, None]))
         has = is_min.any(axis=1)
         first = np.argmax(is_min, axis=1)
         last = ncol - 1 - np.argmax(is_min[:, ::-1], axis=1)
         i = np.where(has, first if o.mode == "top_edge" else last, 0)
     good = (-der[np.arange(len(i)), i] > 0.1 * contrast) & (i > 0) & (i < ncol - 1)
     if not good.any():
-        return None
+        return none
     ii = i[good]
     rows = np.nonzero(good)[0]
     j = np.arange(-win, win + 1)
     cols = np.clip(ii[:, None] + j[None, :], 0, ncol - 1)
-    g = np.maximum(0.0, -der[rows[:, None], cols] - 0.1 * contrast)
+    g = np.maximum(0.0, -der[rows[:, None], cols] - 0.1 * contrast[rows, None])
     gsum = g.sum(axis=1)
     ok_g = gsum > 0
     pos = offs[cols[:, win]] + 0.5 * o.edge_step_px  # the derivative sits between samples
     pos[ok_g] = (np.sum(g * (offs[cols] + 0.5 * o.edge_step_px), axis=1) / np.where(ok_g, gsum, 1.0))[ok_g]
-    pts = base[rows] + pos[:, None] * (nv[rows] if len(nv) > 1 else nv)
-    return (pts, rows) if return_rows else pts
+    return base[rows] + pos[:, None] * nv[rows], rows
 
 
 def _project_n(camera: CameraModel, pts_n: np.ndarray) -> np.ndarray:

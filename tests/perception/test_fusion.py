@@ -112,8 +112,8 @@ def test_a_failed_size_fit_far_from_the_region_centroid_makes_the_target_ambiguo
     pair, va, _ = synthetic_pair([SynthObject(0.0, 0.0, 3, 10.0)], displacement_mm=(40.0, 0.0, 0.0), seed=13)
     det = detection_from_mask(va.masks[0], TARGET, 0.99)
     c = det.centroid_px
-    monkeypatch.setattr(fusion, "size_depth", lambda *a, **k: SizeDepthResult(
-        False, 300.0, 1.0, (c[0], c[1] + 12.0), reason="the two sizes disagree"))
+    monkeypatch.setattr(fusion, "size_depths", lambda image, dets, *a, **k: [SizeDepthResult(
+        False, 300.0, 1.0, (c[0], c[1] + 12.0), reason="the two sizes disagree") for _ in dets])
     t = FusedLayerEstimator().estimate(pair, [det])[0]
     assert t.cues["disparity"]["ok"], t.cues["disparity"]  # a depth, but no top face to pinch at
     assert t.ambiguous and t.layer is None and "top face" in t.reason
