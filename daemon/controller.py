@@ -28,6 +28,13 @@ from states.machine import EXTERNAL_EVENTS, GATE_EVENTS, State, build_machine
 
 log = structlog.get_logger("monopick.controller")
 
+#: Cycle times the counters keep (the latest; ~2 days of a 15 s cycle): the run summary's mean
+#: is over these. The log has every cycle; a service must not grow a list for weeks.
+CYCLE_TIMES_KEPT = 10_000
+#: Transitions ``Controller.transitions`` keeps (~11 a cycle, ~0.25 KB each): ~90 cycles, so
+#: the history is full within a soak's warm-up instead of growing for its first 900 cycles.
+TRANSITIONS_KEPT = 1_000
+
 
 @dataclass(frozen=True)
 class Event:
@@ -63,7 +70,7 @@ class Controller:
         self.paused = False
         self._pending_action = False
         # the recent transitions (bounded: a service runs for weeks; the log holds them all)
-        self.transitions: deque[dict[str, Any]] = deque(maxlen=10_000)
+        self.transitions: deque[dict[str, Any]] = deque(maxlen=TRANSITIONS_KEPT)
         self.started = False
         self._shutdown = threading.Event()
         self.last_state_change_s = time.monotonic()
@@ -140,7 +147,8 @@ class Controller:
 
     def _check_recorder(self) -> None:
         """A log that can no longer be written (disk full, folder gone) stops the cell safely:
-        the black box is part of the safety case. Checked once per loop turn."""
+        the black box is part of the safety case. Checked once per loop turn. The failure stays
+        for the run: ``start`` is refused from then on, even after a reset."""
         err = getattr(self.ctx.recorder, "error", None)
         if err is None or self._recorder_failed:
             return
@@ -181,6 +189,12 @@ class Controller:
                         reason="the recovery after reset did not complete; reset again")
             self.ctx.recorder.message("/monopick/ignored", {**rec, "reason": "recovery incomplete"})
             return
+        if ev.name == "start" and self._recorder_failed:
+            # the black box failed in this run (disk full, folder gone): a reset must not let the
+            # cell work on unrecorded; a new run (restart, or a reload) opens a new log file
+            log.warning("start_refused", state=self.state.value,
+                        reason="the log writer failed in this run; restart or reload the daemon")
+            return
         src = self.state
         if ev.name in ("fail", "timeout", "estop"):
             self.ctx.fault_cause = str(ev.data.get("cause", ev.name))
@@ -207,6 +221,7 @@ class Controller:
             self.ctx.cancel.clear()
         if dst is State.FAULT:
             self.ctx.counters.faults += 1
+        self._bound_counters()
         rec = {"from": src.value, "to": dst.value, "event": ev.name, "source": ev.source,
                "cycle": self.ctx.cycle.cycle, "visit": self.visit,
                "t_clock_s": round(self.ctx.clock.now(), 6), "t_unix_s": round(time.time(), 6)}
@@ -221,6 +236,13 @@ class Controller:
             self.on_transition(rec)
         if self._finishing:
             self._maybe_finish()
+
+    def _bound_counters(self) -> None:
+        """Keep only the latest ``CYCLE_TIMES_KEPT`` cycle times (the actions append one per
+        placed part; the counters live in states/context.py, which must not know the service)."""
+        times = self.ctx.counters.cycle_times_s
+        if len(times) > CYCLE_TIMES_KEPT:
+            del times[:len(times) - CYCLE_TIMES_KEPT]
 
     def _maybe_finish(self) -> None:
         """While finishing: stop as soon as no part is in the gripper."""

@@ -1,4 +1,4 @@
-"""`monopick log recover FILE [-o OUT]` and `monopick log info FILE`.
+"""`monopick log recover FILE [-o OUT]` and `monopick log info FILE...`.
 
 A daemon killed mid-run (SIGKILL, power loss) leaves an MCAP file without its summary and
 index: it still reads up to its last complete chunk with a streaming reader, but indexed readers
@@ -104,10 +104,20 @@ def log_info(path: str | Path) -> dict[str, Any]:
     for cid, ch in s.channels.items():
         sc = s.schemas.get(ch.schema_id)
         topics[ch.topic] = {"schema": sc.name if sc else "", "messages": counts.get(cid, 0)}
+    metadata = {m.name: dict(m.metadata) for m in s.metadata}
     return {"file": str(path), "profile": s.profile, "complete": s.complete, "stopped_because": s.error,
-            "messages": len(s.messages), "topics": topics,
-            "metadata": {m.name: dict(m.metadata) for m in s.metadata},
-            "attachments": [a.name for a in s.attachments]}
+            "messages": len(s.messages), "topics": topics, "metadata": metadata,
+            "attachments": [a.name for a in s.attachments], "run": _run_of(Path(path), metadata)}
+
+
+def _run_of(path: Path, metadata: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """Which run a file belongs to and its part: a rotated run is a series of files, each
+    readable alone, found next to each other (``<stem>.mcap``, ``<stem>-part002.mcap`` ...)."""
+    from daemon.replay import expand_parts
+
+    md = metadata.get("monopick", {})
+    parts = [str(p) for p in expand_parts(path)] if path.exists() else [str(path)]
+    return {"run_id": md.get("run_id", ""), "part": int(md.get("part", "1") or 1), "parts": parts}
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
@@ -127,21 +137,39 @@ def cmd_recover(args: argparse.Namespace) -> int:
 def cmd_info(args: argparse.Namespace) -> int:
     import json
 
-    src = Path(args.file)
-    if not src.is_file():
+    srcs = [Path(f) for f in args.file]
+    missing = [s for s in srcs if not s.is_file()]
+    for src in missing:
         print(f"{src}: no such file", file=sys.stderr)
+    if missing:
         return 2
-    info = log_info(src)
+    infos = [log_info(src) for src in srcs]
     if args.json:
-        print(json.dumps(info, indent=1))
+        print(json.dumps(infos[0] if len(infos) == 1 else infos, indent=1))
         return 0
+    for src, info in zip(srcs, infos, strict=True):
+        _print_info(src, info)
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for info in infos:
+        runs.setdefault(info["run"]["run_id"], []).append(info)
+    for run_id, group in runs.items():
+        if len(group) > 1:  # the parts of one rotated run given together: its totals
+            state = "all complete" if all(i["complete"] for i in group) else "NOT all finished"
+            print(f"run {run_id}: {len(group)} files, {sum(i['messages'] for i in group)} messages, {state}")
+    return 0
+
+
+def _print_info(src: Path, info: dict[str, Any]) -> None:
     state = "complete" if info["complete"] else f"NOT finished ({info['stopped_because'] or 'no footer'})"
     print(f"{src}: profile {info['profile']!r}, {info['messages']} messages, {state}")
+    run = info["run"]
+    if len(run["parts"]) > 1:
+        print(f"  part {run['part']} of a rotated run ({run['run_id']}): "
+              + ", ".join(Path(p).name for p in run["parts"]))
     for t, v in sorted(info["topics"].items()):
         print(f"  {t:<28} {v['schema']:<30} {v['messages']:>7}")
     if info["attachments"]:
         print("  attachments: " + ", ".join(info["attachments"]))
-    return 0
 
 
 def register(sub: Any) -> None:
@@ -152,7 +180,7 @@ def register(sub: Any) -> None:
     r.add_argument("file")
     r.add_argument("-o", "--output", help="where to write (default FILE.recovered.mcap)")
     r.set_defaults(func=cmd_recover)
-    i = lsub.add_parser("info", help="topics, schemas and message counts of a log")
-    i.add_argument("file")
+    i = lsub.add_parser("info", help="topics, schemas and message counts of a log (or of the parts of a rotated run)")
+    i.add_argument("file", nargs="+", help="MCAP file(s); a part of a rotated run also names the run's other parts")
     i.add_argument("--json", action="store_true")
     i.set_defaults(func=cmd_info)

@@ -18,7 +18,14 @@ reads up to its last complete chunk (``read_messages`` falls back to a streaming
 Rotation: when the file reaches ``rotate_mb`` or has been open ``rotate_s``, it is finished
 (summary and index written) and the next part ``<stem>-partNNN.mcap`` starts with the same
 metadata, attachments and the latched setup messages (calibration, table), so every part is
-self-contained. All parts of a run share ``metadata["monopick"]["run_id"]``.
+self-contained. All parts of a run share ``metadata["monopick"]["run_id"]``. It is checked when
+a message is written, so a file ends at most one chunk (``chunk_size_bytes``) past the size.
+
+Why a service must rotate: the MCAP writer keeps the file's chunk index (one entry of ~1-2 KB
+per chunk, and a chunk is closed at every flush, i.e. every ``flush_interval_s`` while messages
+flow) in memory until the file is finished. One file per run grows that by ~5 MB an hour, for
+as long as the daemon runs. With rotation the index holds at most ``rotate_s / flush_interval_s``
++ ``rotate_mb / chunk size`` entries (config defaults: an hour, 1 GB).
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import socket
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,7 +96,7 @@ class Recorder:
                  flush_interval_s: float = 1.0, chunk_size_bytes: int = 1 << 20,
                  max_pending_images: int = 32, queue_size: int = 2048,
                  rotate_mb: float | None = None, rotate_s: float | None = None,
-                 foxglove: bool = True) -> None:
+                 foxglove: bool = True, clock: Callable[[], float] = time.monotonic) -> None:
         self.path = Path(path)
         self.image_encoding = image_encoding
         self.jpeg_quality = jpeg_quality
@@ -98,6 +106,7 @@ class Recorder:
         self.queue_size = queue_size
         self.rotate_bytes = int(rotate_mb * 1e6) if rotate_mb else None
         self.rotate_s = rotate_s or None
+        self._clock = clock  # the age of a file for rotate_s (a test drives it)
         self.stats = RecorderStats()
         self.run_id = uuid.uuid4().hex
         self._convert = fx.FoxgloveConverter() if foxglove else None
@@ -145,7 +154,7 @@ class Recorder:
         self._writer.start(profile=PROFILE, library=f"monopick-recorder/{FORMAT_VERSION}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._file_opened_s = time.monotonic()
+        self._file_opened_s = self._clock()
         self.stats.files.append(str(p))
         meta = {"format_version": str(FORMAT_VERSION), "host": socket.gethostname(),
                 "started_unix_s": f"{time.time():.3f}", "run_id": self.run_id, "part": str(self._part)}
@@ -171,7 +180,7 @@ class Recorder:
 
     def _maybe_rotate(self) -> None:
         by_size = self.rotate_bytes is not None and self._fh.tell() >= self.rotate_bytes
-        by_time = self.rotate_s is not None and time.monotonic() - self._file_opened_s >= self.rotate_s
+        by_time = self.rotate_s is not None and self._clock() - self._file_opened_s >= self.rotate_s
         if by_size or by_time:
             self._finish_file()
             self._start_file()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -221,6 +222,12 @@ def _axis_angle(axis: np.ndarray, ang: float) -> np.ndarray:
     return np.eye(3) + math.sin(ang) * k + (1 - math.cos(ang)) * (k @ k)
 
 
+#: How many of the latest cell events (moves, grasps, releases ...) and placed objects the cell
+#: keeps: about 100 cycles' worth of events, a few trays of parts in the box.
+EVENTS_KEPT = 1000
+PLACED_KEPT = 100
+
+
 class SimCell:
     """World + robot + gripper physics of the simulated cell; deterministic for a seed."""
 
@@ -242,9 +249,12 @@ class SimCell:
         self.width_mm: float = float(config.gripper.initial_width_mm)
         self.held_id: int | None = None
         self._held_offset: np.ndarray | None = None  # T_tool_object (4x4) while held
-        self.placed_objects: list[SimObject] = []
+        # the recent history only: a soak or a service runs the sim for days, and nothing reads
+        # further back than the last trays (the counts are in ``stats``, the moves in the log)
+        self.placed_objects: deque[SimObject] = deque(maxlen=PLACED_KEPT)
         self.stats = CellStats()
-        self.events: list[CellEvent] = []
+        self.events: deque[CellEvent] = deque(maxlen=EVENTS_KEPT)
+        self._events_seen = 0  # CellEvent.seq keeps counting past the bound
         self._renderer: Renderer | None = None
 
     # --- bookkeeping ---------------------------------------------------------------------------
@@ -253,7 +263,8 @@ class SimCell:
 
     def _event(self, kind: str, **detail: Any) -> None:
         t = self._now() if self._now is not None else None
-        self.events.append(CellEvent(len(self.events), t, kind, detail))
+        self.events.append(CellEvent(self._events_seen, t, kind, detail))
+        self._events_seen += 1
 
     def new_tray(self, seed: int | None = None) -> World:
         """Replace the objects on the table with a fresh tray (stats are kept)."""

@@ -37,6 +37,8 @@ ERR_ERROR_HELD = 7050
 ERR_COLLISION = 7060
 ERR_EMERGENCY_STOP = 7070
 ERR_STOPPED = 7080
+#: Request lines kept in ``received`` (tests read the latest; up to twice this many are held)
+RECEIVED_KEPT = 1000
 
 ERROR_TEXT = {
     ERR_BUSY: "Busy",
@@ -239,7 +241,7 @@ class MelfaEmulator(DeviceThread):
         self.error: tuple[int, int] | None = None  # (number, level)
         self.variables: dict[str, tuple[Pose, tuple[int, int]]] = {}
         self.motion: _Motion | None = None
-        # Test hooks and counters.
+        # Test hooks and counters: the latest RECEIVED_KEPT..2x request lines
         self.received: list[str] = []
         self.muted = False
         self._busy_next = 0
@@ -354,6 +356,8 @@ class MelfaEmulator(DeviceThread):
         except UnicodeDecodeError:
             return [self._err(ERR_SYNTAX)]
         self.received.append(line)
+        if len(self.received) > 2 * RECEIVED_KEPT:  # a soak or a sim service runs for days
+            del self.received[:-RECEIVED_KEPT]
         parts = line.split(";", 2)
         if len(raw) > r3.MAX_REQUEST_BYTES or len(parts) != 3 or parts[0] != "1":
             return [self._err(ERR_SYNTAX)]

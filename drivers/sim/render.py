@@ -243,6 +243,10 @@ def _face_matrix(face: _Face, r_bc: np.ndarray, c: np.ndarray) -> tuple[np.ndarr
 
 # --- the renderer ------------------------------------------------------------------------------
 
+#: Object textures a renderer keeps (LRU): two trays of the default world (up to 18 objects).
+#: A world with more objects than this keeps all of its own (see ``Renderer._texture``).
+TEXTURE_CACHE = 32
+
 @dataclass
 class _Background:
     albedo: np.ndarray  # H x W x 3 float32
@@ -254,13 +258,15 @@ class Renderer:
     """Renders a :class:`World` through a :class:`CameraModel` at a camera pose."""
 
     def __init__(self, camera: CameraModel, *, supersample: int = 3, noise_seed: int = 0,
-                 cache_size: int = 8) -> None:
+                 cache_size: int = 8, texture_cache: int = TEXTURE_CACHE) -> None:
         self.camera = camera
         self.supersample = int(supersample)
         self.noise_seed = int(noise_seed)
         self.cache_size = int(cache_size)
+        self.texture_cache = max(1, int(texture_cache))
         self._bg: OrderedDict[bytes, _Background] = OrderedDict()
         self._tex: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._tex_floor = 0  # objects in the world being drawn: never evicted mid-frame
         self._noise: np.ndarray | None = None
         self._grad: tuple[np.ndarray, np.ndarray] | None = None
         self._table_tex: dict[tuple, tuple[np.ndarray, float, float]] = {}
@@ -301,6 +307,7 @@ class Renderer:
             sg = (cv2.transform(bg.walls, dm) + shades[0]) * grad
             img = cv2.multiply(bg.albedo, cv2.merge([sg, sg, sg]))
         t_cam_base = invert(t_base_cam)
+        self._tex_floor = len(world.objects)
         order = sorted(world.objects, key=lambda o: -float(apply(t_cam_base, o.top_center())[2]))
         for o in order:
             self._draw_object(o, r_bc, c, rays, zbuf, ids, img, light, grad)
@@ -461,13 +468,20 @@ class Renderer:
 
     # textures ----------------------------------------------------------------------------------
     def _texture(self, o: SimObject) -> np.ndarray:
+        """The object's top texture, from an LRU of ``texture_cache`` entries (~0.1-0.4 MB each).
+
+        Every tray brings new objects (new texture seeds), so a larger cache only keeps textures
+        of trays that are gone: it holds the current tray (never less than the objects being
+        drawn, or every frame would rebuild them) plus a little slack for the previous one."""
         key = (o.kind, o.length_mm, o.width_mm, o.tint, o.texture_seed)
         tex = self._tex.get(key)
-        if tex is None:
-            tex = object_texture(o)
-            self._tex[key] = tex
-            while len(self._tex) > 256:
-                self._tex.popitem(last=False)
+        if tex is not None:
+            self._tex.move_to_end(key)
+            return tex
+        tex = object_texture(o)
+        self._tex[key] = tex
+        while len(self._tex) > max(self.texture_cache, self._tex_floor):
+            self._tex.popitem(last=False)
         return tex
 
     def _noise_pool(self) -> np.ndarray:
