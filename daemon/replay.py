@@ -89,7 +89,7 @@ def _read_one(p: Path) -> tuple[dict[str, dict[str, str]], dict[str, bytes], lis
                               f"recovered file")
         fh.seek(0)
         try:
-            reader = make_reader(fh)
+            reader = make_reader(fh, validate_crcs=True)  # a flipped byte in an image is corruption too
             header = reader.get_header()
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             attachments = {a.name: a.data for a in reader.iter_attachments()}

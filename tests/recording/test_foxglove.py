@@ -4,6 +4,7 @@ writer thread from what the controller logged."""
 from __future__ import annotations
 
 import json
+import math
 from collections import Counter, defaultdict
 
 import numpy as np
@@ -116,11 +117,14 @@ def test_targets_get_frames_and_scene_objects(demo):
     _, msgs = demo
     targets = [b for t, _, b, _ in msgs if t == "/monopick/targets"]
     frames = {tr["child_frame_id"] for t, _, b, _ in msgs if t == fx.TOPIC_TF for tr in b["transforms"]}
-    assert {f"target/{targets[0]['cycle']}/{i}" for i in range(len(targets[0]["targets"]))} <= frames
+    placed = [i for i, t in enumerate(targets[0]["targets"]) if all(map(math.isfinite, t["xyz_cam_mm"]))]
+    assert placed and any(not t["xyz_cam_mm"] or not all(map(math.isfinite, t["xyz_cam_mm"]))
+                          for t in targets[0]["targets"])  # non-targets have no position: no frame
+    assert {f"target/{targets[0]['cycle']}/{i}" for i in placed} <= frames
     objs = [b for t, _, b, _ in msgs if t == fx.TOPIC_SCENE_OBJECTS]
     assert len(objs) == len(targets)
     assert objs[0]["deletions"][0]["type"] == 1  # the previous cycle's objects go
-    assert len(objs[0]["entities"][0]["cubes"]) == len(targets[0]["targets"])
+    assert len(objs[0]["entities"][0]["cubes"]) == len(placed)  # a cube where a position is known
     table = [b for t, _, b, _ in msgs if t == fx.TOPIC_SCENE_TABLE]
     assert len(table) == 1 and len(table[0]["entities"][0]["cubes"]) == 20  # the 4 x 5 fixture cells
     plans = [b for t, _, b, _ in msgs if t == fx.TOPIC_SCENE_PLANS]

@@ -34,14 +34,14 @@ def test_perception_only_is_unchanged_with_the_recorded_build(demo_log, capsys):
 
 def test_perception_only_reports_a_tightened_snap_band(demo_log, tmp_path, capsys):
     data = yaml.safe_load((ROOT / "config" / "sim.yaml").read_text())
-    data["perception"]["layers"]["options"] = {"snap_band_mm": 0.3}
+    data["perception"]["layers"]["options"] = {"max_offset_mm": 0.3}
     cfg = tmp_path / "tight.yaml"
     cfg.write_text(yaml.safe_dump(data))
     assert main(["replay", str(demo_log), "--perception-only", "--config", str(cfg), "--json"]) == 1
     r = json.loads(capsys.readouterr().out)["report"]
     assert r["changed"] and r["totals"]["layer_changed"] > 0 and r["totals"]["ambiguity_changed"] > 0
     change = next(c for c in r["cycles"] if c["ambiguity_changed"])["ambiguity_changed"][0]
-    assert change["from"] is False and change["to"] is True and "nearest layer" in change["reason"]
+    assert change["from"] is False and change["to"] is True and "band 0.3 mm" in change["reason"]
 
 
 def _foreign(path):
