@@ -44,7 +44,8 @@ class MatchOptions(BaseModel):
     vertical_slack_px: int = Field(3, ge=0, le=20, description="search across the epipolar line")
     depth_margin_mm: float = Field(40.0, ge=0.0, description="search beyond the layer depths")
     lk_iterations: int = Field(12, ge=0, le=100)
-    lk_tolerance_px: float = Field(1e-3, gt=0.0)
+    lk_tolerance_px: float = Field(1e-2, gt=0.0, description="stop when the update is below this; half the "
+                                   "model floor (sigma_floor_px): 1e-3 cost ~15 % more and moved depths by < 0.01 mm")
     mask_dilate_px: int = Field(2, ge=0, le=10, description="weights: object mask grown by this")
     min_quality: float = Field(0.8, ge=-1.0, le=1.0, description="final ZNCC below this -> not ok")
     max_epipolar_px: float = Field(1.5, ge=0.0, description="|dy| above this -> not ok")
