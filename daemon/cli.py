@@ -52,11 +52,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         print("--max-cycles must be >= 0", file=sys.stderr)
         return EXIT_USAGE
     log_dir = Path(args.log_dir) if args.log_dir else Path("logs")
+    from daemon.recorder import ensure_writable_dir
+
     try:
-        log_dir.mkdir(parents=True, exist_ok=True)
-        probe = log_dir / ".monopick-write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
+        ensure_writable_dir(log_dir)
     except OSError as e:
         print(f"--log-dir {log_dir}: cannot write there ({e.strerror}); choose another folder", file=sys.stderr)
         return EXIT_USAGE

@@ -71,6 +71,17 @@ def part_path(first: Path, part: int) -> Path:
     return first if part <= 1 else first.with_name(f"{first.stem}-part{part:03d}{first.suffix}")
 
 
+def ensure_writable_dir(path: Path) -> None:
+    """Create ``path`` if needed and prove a file can be written there (raises ``OSError``).
+
+    An existing folder without write permission would otherwise fail only at the first log file,
+    deep in a run (for the service: exit 3, a systemd restart, the arm homed again)."""
+    path.mkdir(parents=True, exist_ok=True)
+    probe = path / ".monopick-write-test"
+    probe.write_bytes(b"")
+    probe.unlink()
+
+
 @dataclass
 class RecorderStats:
     """What the recorder did."""

@@ -454,13 +454,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     logs.configure(cfg.logging.level, _log_format(cfg.logging.format))
     log_dir = Path(args.log_dir) if args.log_dir else default_log_dir()
+    from daemon.recorder import ensure_writable_dir
+
     try:
-        # probed like `monopick run` does: an existing folder we cannot write to would otherwise
-        # crash the first run (exit 3) and have systemd restart the service, moving the arm again
-        log_dir.mkdir(parents=True, exist_ok=True)
-        probe = log_dir / ".monopick-write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
+        ensure_writable_dir(log_dir)  # probed like `monopick run` does (see there why)
     except OSError as e:
         print(f"monopick serve: log folder {log_dir}: cannot write there ({e.strerror or e})",
               file=sys.stderr)
