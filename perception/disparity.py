@@ -492,16 +492,24 @@ class FrameDisparity:
     d_max: int
 
 
+def _block_setup(pair: StereoPair, options: BlockOptions | None, rect: Rectification | None,
+                 grays: tuple[np.ndarray, np.ndarray] | None
+                 ) -> tuple[BlockOptions, Rectification, np.ndarray, np.ndarray, int, int]:
+    """What both block-matching scopes start from: options, rectification, the grey views and
+    the whole-pixel disparity range the table allows (one pixel of slack each way)."""
+    o = options or BlockOptions()
+    rect = rect or rectification(pair.camera, pair.displacement_cam_mm, pair.rotation_ab)
+    ga, gb = grays or (_gray(pair.image_a), _gray(pair.image_b))
+    d_lo, d_hi = _search_range(rect, pair, o.depth_margin_mm)
+    return o, rect, ga, gb, max(0, math.floor(d_lo) - 1), math.ceil(d_hi) + 1
+
+
 def dense_frame_disparity(pair: StereoPair, options: BlockOptions | None = None, *,
                           rect: Rectification | None = None,
                           grays: tuple[np.ndarray, np.ndarray] | None = None) -> FrameDisparity:
     """Block matching over the whole frame (the paper's way: one disparity map per pair)."""
-    o = options or BlockOptions()
+    o, rect, ga, gb, d_min, d_max = _block_setup(pair, options, rect, grays)
     cam = pair.camera
-    rect = rect or rectification(cam, pair.displacement_cam_mm, pair.rotation_ab)
-    ga, gb = grays or (_gray(pair.image_a), _gray(pair.image_b))
-    d_lo, d_hi = _search_range(rect, pair, o.depth_margin_mm)
-    d_min, d_max = max(0, math.floor(d_lo) - 1), math.ceil(d_hi) + 1
     h, w = ga.shape
     x0, y0 = -d_max - o.block_px, -o.block_px  # room on the left for the largest disparity
     ww, hh = w - x0 + o.block_px, h - y0 + o.block_px
@@ -548,12 +556,8 @@ def dense_object_disparity(pair: StereoPair, det: Detection, options: BlockOptio
                            grays: tuple[np.ndarray, np.ndarray] | None = None) -> DisparityResult:
     """Algorithm 1's "disparity clustering" for one object: dense block matching over its region,
     then the median of the valid, consistent disparities inside the object's mask."""
-    o = options or BlockOptions()
+    o, rect, ga, gb, d_min, d_max = _block_setup(pair, options, rect, grays)
     cam = pair.camera
-    rect = rect or rectification(cam, pair.displacement_cam_mm, pair.rotation_ab)
-    ga, gb = grays or (_gray(pair.image_a), _gray(pair.image_b))
-    d_lo, d_hi = _search_range(rect, pair, o.depth_margin_mm)
-    d_min, d_max = max(0, math.floor(d_lo) - 1), math.ceil(d_hi) + 1
     bx0, by0, bx1, by1 = _rect_box(rect, cam, det)
     m = o.margin_px + o.block_px
     x0, y0 = math.floor(bx0) - m - d_max, math.floor(by0) - m

@@ -134,12 +134,7 @@ class Proposal:
 
 def proposal_iou(a: Proposal, b: Proposal) -> float:
     """Mask IoU of two proposals (only their boxes' overlap is scanned)."""
-    ax0, ay0, ax1, ay1 = a.bbox()
-    bx0, by0, bx1, by1 = b.bbox()
-    x0, y0, x1, y1 = max(ax0, bx0), max(ay0, by0), min(ax1, bx1), min(ay1, by1)
-    if x1 <= x0 or y1 <= y0:
-        return 0.0
-    inter = int(np.count_nonzero(a.roi[y0 - ay0:y1 - ay0, x0 - ax0:x1 - ax0] & b.roi[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0]))
+    inter = _intersection(a, b)
     if inter == 0:
         return 0.0
     return inter / float(a.area + b.area - inter)
