@@ -139,7 +139,11 @@ def run_local(runs: list[list[str]], *, jobs: int, perception_only: bool, config
                 results.append(replay_job(r, perception_only, config))
                 bar.update(1)
         else:
-            with ProcessPoolExecutor(max_workers=jobs) as ex:
+            # fresh interpreters, not fork(): this process has threads (perception's worker, the
+            # recorder's writer) whose locks a forked child would inherit held, and hang on
+            import multiprocessing
+
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
                 futs = [ex.submit(replay_job, r, perception_only, config) for r in runs]
                 for fut in as_completed(futs):
                     results.append(fut.result())

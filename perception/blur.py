@@ -58,7 +58,11 @@ def _box_mask(shape: tuple[int, int], boxes: Sequence[tuple[float, float, float,
 
 def sharpness_maps(image: np.ndarray, *, presmooth_sigma_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The Laplacian and the two gradients of the (pre-smoothed) grey image: what
-    :func:`sharpness_ratio` averages; computed once per image when several regions are scored."""
+    :func:`sharpness_ratio` averages; computed once per image when several regions are scored.
+
+    The gradients are the plain 3x3 Sobel sums, 8 x the central-difference gradient:
+    :func:`ratio_from_maps` divides their energy by 64 (a scale inside ``cv2.Sobel`` is an
+    extra pass over the image)."""
     import cv2
 
     gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
@@ -66,13 +70,18 @@ def sharpness_maps(image: np.ndarray, *, presmooth_sigma_px: float = 1.0) -> tup
     if presmooth_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), presmooth_sigma_px)
     lap = cv2.Laplacian(g, cv2.CV_32F, ksize=1)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     return lap, gx, gy
 
 
+#: :func:`sharpness_maps`' gradients are 8 x the central difference: energy x 64
+_SOBEL_ENERGY = 64.0
+
+
 def ratio_from_maps(lap: np.ndarray, gx: np.ndarray, gy: np.ndarray, mask: np.ndarray | None) -> float:
-    """Variance of ``lap`` / mean of ``gx^2 + gy^2`` over ``mask`` (None = all but the 1-px rim).
+    """Variance of ``lap`` / mean of ``gx^2 + gy^2`` (central differences) over ``mask`` (None =
+    all but the 1-px rim).
 
     From first and second moments (``cv2.meanStdDev``): no squared-gradient image and no
     boolean gathers, a few times cheaper than the numpy way. Over a mask, the moments of the
@@ -86,7 +95,7 @@ def ratio_from_maps(lap: np.ndarray, gx: np.ndarray, gy: np.ndarray, mask: np.nd
         m_l, s_l = cv2.meanStdDev(lap)
         m_x, s_x = cv2.meanStdDev(gx)
         m_y, s_y = cv2.meanStdDev(gy)
-        e = float(s_x[0, 0] ** 2 + m_x[0, 0] ** 2 + s_y[0, 0] ** 2 + m_y[0, 0] ** 2)
+        e = float(s_x[0, 0] ** 2 + m_x[0, 0] ** 2 + s_y[0, 0] ** 2 + m_y[0, 0] ** 2) / _SOBEL_ENERGY
         return float(s_l[0, 0] ** 2) / e if e > 1e-9 else 0.0
     n = float(np.count_nonzero(mask))
     if n == 0:
@@ -98,7 +107,7 @@ def ratio_from_maps(lap: np.ndarray, gx: np.ndarray, gy: np.ndarray, mask: np.nd
         sums.append((float(m[0, 0]) * a.size, (float(sd[0, 0]) ** 2 + float(m[0, 0]) ** 2) * a.size))
     mean_l = sums[0][0] / n
     var_l = max(0.0, sums[0][1] / n - mean_l * mean_l)
-    e = (sums[1][1] + sums[2][1]) / n
+    e = (sums[1][1] + sums[2][1]) / n / _SOBEL_ENERGY
     return var_l / e if e > 1e-9 else 0.0
 
 
@@ -138,6 +147,14 @@ class BlurVerdict:
     reason: str = ""
 
 
+@dataclass
+class PreparedImages:
+    """:meth:`BlurCheck.prepare`: per image its (Laplacian, gx, gy) maps and its whole-image score."""
+
+    maps: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    whole: tuple[float, ...]
+
+
 class BlurCheck:
     """Asks for a re-capture when a capture, or one of the pair, is blurred."""
 
@@ -151,15 +168,28 @@ class BlurCheck:
         fn = sharpness_ratio if self.opt.metric == "normalized" else laplacian_variance
         return fn(image, boxes, margin_px=self.opt.margin_px, presmooth_sigma_px=self.opt.presmooth_sigma_px)
 
-    def check(self, images: Sequence[np.ndarray], detections: Sequence[Detection] | None = None) -> BlurVerdict:
-        """Score the first image over the detections' boxes, and every image whole."""
+    def prepare(self, images: Sequence[np.ndarray]) -> PreparedImages | None:
+        """The part of :meth:`check` that needs no detections: each image's filter maps and its
+        whole-image score (None for the ``variance`` metric, which has no such split). Pure
+        OpenCV work: it can run on another thread while the detector runs."""
+        if self.opt.metric != "normalized":
+            return None
+        maps = [sharpness_maps(im, presmooth_sigma_px=self.opt.presmooth_sigma_px) for im in images]
+        return PreparedImages(maps, tuple(ratio_from_maps(*m, None) for m in maps))
+
+    def check(self, images: Sequence[np.ndarray], detections: Sequence[Detection] | None = None, *,
+              prepared: PreparedImages | None = None) -> BlurVerdict:
+        """Score the first image over the detections' boxes, and every image whole
+        (``prepared``: :meth:`prepare` of the same images, done earlier)."""
         boxes = [d.box_px for d in detections] if detections else None
         # absolute: the first capture over its objects (the boxes belong to it);
         # relative: the whole captures against each other (the objects moved between them)
-        if self.opt.metric == "normalized":  # filter each image once, score its regions from that
-            maps = [sharpness_maps(im, presmooth_sigma_px=self.opt.presmooth_sigma_px) for im in images]
-            first = ratio_from_maps(*maps[0], _box_mask(maps[0][0].shape, boxes, self.opt.margin_px))
-            whole = tuple(ratio_from_maps(*m, None) for m in maps)
+        if prepared is None:
+            prepared = self.prepare(images)
+        if prepared is not None:  # each image filtered once, its regions scored from that
+            m0 = prepared.maps[0]
+            first = ratio_from_maps(*m0, _box_mask(m0[0].shape, boxes, self.opt.margin_px))
+            whole = prepared.whole
         else:
             first = self.score(images[0], boxes)
             whole = tuple(self.score(im) for im in images)

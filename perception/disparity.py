@@ -240,18 +240,32 @@ def _finish(rect: Rectification, pair: StereoPair, det: Detection, d: float, sig
 # ---------------------------------------------------------------- production: per-object matching
 
 
-def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None = None, *,
-                 weight_mask: np.ndarray | None = None,
-                 weight_roi: tuple[np.ndarray, int, int] | None = None,
-                 rect: Rectification | None = None,
-                 grays: tuple[np.ndarray, np.ndarray] | None = None) -> DisparityResult:
-    """One object's sub-pixel disparity: template match along the epipolar line, then LK.
+@dataclass
+class CoarseMatch:
+    """:func:`coarse_match`: one object's rectified template (image A) and the template
+    matching's peak along the epipolar line in image B, before the LK refinement."""
 
-    ``weight_mask`` (image A, H x W, nonzero = use) restricts the photometric fit to the parts
-    of the patch that are at the object's depth (e.g. the top face from
-    :func:`perception.size_depth.size_depth`); by default the detection's region, grown by
-    ``mask_dilate_px``. ``weight_roi`` = (mask, x0, y0) gives the same as an ROI of image A.
-    """
+    templ: np.ndarray  # the rectified patch of image A (float32), origin (tx0, ty0)
+    mxa: np.ndarray  # its remap grid into image A
+    mya: np.ndarray
+    tx0: int
+    ty0: int
+    shift: np.ndarray  # B_rect(x + shift) = A_rect(x), sub-pixel from the score's parabola
+    peak: float  # the normalised correlation at the peak, and the best one 3 px or more away
+    second: float
+    coarse_px: float  # the disparity the coarse stage found
+    d_min: float  # the table's disparity range
+    d_max: float
+
+
+def coarse_match(pair: StereoPair, det: Detection, options: MatchOptions | None = None, *,
+                 rect: Rectification | None = None,
+                 grays: tuple[np.ndarray, np.ndarray] | None = None) -> CoarseMatch:
+    """The first stage of :func:`match_object`: template matching along the epipolar line.
+
+    It needs only the detection's box (no weights): OpenCV work on two small patches that
+    releases the GIL, so the layer stage runs it for every target on a worker thread while the
+    size fits run (the results are the same as in one call)."""
     import cv2
 
     o = options or MatchOptions()
@@ -265,6 +279,47 @@ def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None 
     tw, th = math.ceil(bx1) + m - tx0 + 1, math.ceil(by1) + m - ty0 + 1
     mxa, mya = rect.grid_maps(cam, tx0, ty0, tw, th, view="a")
     templ = _remap(ga, mxa, mya)
+    # template matching over the strip of image B where the object can be
+    dlo, dhi = math.floor(d_min) - 1, math.ceil(d_max) + 1
+    vs = o.vertical_slack_px
+    sx0, sy0 = tx0 - dhi, ty0 - vs
+    sw, sh = tw + (dhi - dlo), th + 2 * vs
+    mxb, myb = rect.grid_maps(cam, sx0, sy0, sw, sh, view="b")
+    strip = _remap(gb, mxb, myb)
+    score = cv2.matchTemplate(strip, templ, cv2.TM_CCOEFF_NORMED)
+    _, peak, _, (px, py) = cv2.minMaxLoc(score)
+    fx = _parabola(score[py, px - 1] if px > 0 else None, score[py, px],
+                   score[py, px + 1] if px + 1 < score.shape[1] else None)
+    fy = _parabola(score[py - 1, px] if py > 0 else None, score[py, px],
+                   score[py + 1, px] if py + 1 < score.shape[0] else None)
+    # shift s such that B_rect(x + s) = A_rect(x): s = (strip offset + peak) - template offset
+    shift = np.array([sx0 + px + fx - tx0, sy0 + py + fy - ty0], dtype=float)
+    second = _second_peak(score, px, py, exclude=3)
+    return CoarseMatch(templ, mxa, mya, tx0, ty0, shift, float(peak), float(second),
+                       float(-(sx0 + px + fx - tx0)), d_min, d_max)
+
+
+def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None = None, *,
+                 weight_mask: np.ndarray | None = None,
+                 weight_roi: tuple[np.ndarray, int, int] | None = None,
+                 rect: Rectification | None = None,
+                 grays: tuple[np.ndarray, np.ndarray] | None = None,
+                 coarse: CoarseMatch | None = None) -> DisparityResult:
+    """One object's sub-pixel disparity: template match along the epipolar line, then LK.
+
+    ``weight_mask`` (image A, H x W, nonzero = use) restricts the photometric fit to the parts
+    of the patch that are at the object's depth (e.g. the top face from
+    :func:`perception.size_depth.size_depth`); by default the detection's region, grown by
+    ``mask_dilate_px``. ``weight_roi`` = (mask, x0, y0) gives the same as an ROI of image A.
+    ``coarse``: :func:`coarse_match` of the same pair and detection, done earlier.
+    """
+    import cv2
+
+    o = options or MatchOptions()
+    rect = rect or rectification(pair.camera, pair.displacement_cam_mm, pair.rotation_ab)
+    ga, gb = grays or (_gray(pair.image_a), _gray(pair.image_b))
+    c = coarse or coarse_match(pair, det, o, rect=rect, grays=(ga, gb))
+    mxa, mya = c.mxa, c.mya
     # weights: the object's pixels (grown a little so the outline's gradients count)
     if weight_roi is not None:  # an ROI mask: sample it with the maps moved to its origin
         wm, (wx0, wy0) = weight_roi[0], weight_roi[1:]
@@ -281,24 +336,8 @@ def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None 
     if weights.sum() < 20:
         return _finish(rect, pair, det, float("nan"), float("inf"), 0.0, 0.0, False, "empty patch",
                        o.baseline_sigma_mm, {})
-    # coarse: template matching over the strip of image B where the object can be
-    dlo, dhi = math.floor(d_min) - 1, math.ceil(d_max) + 1
-    vs = o.vertical_slack_px
-    sx0, sy0 = tx0 - dhi, ty0 - vs
-    sw, sh = tw + (dhi - dlo), th + 2 * vs
-    mxb, myb = rect.grid_maps(cam, sx0, sy0, sw, sh, view="b")
-    strip = _remap(gb, mxb, myb)
-    score = cv2.matchTemplate(strip, templ, cv2.TM_CCOEFF_NORMED)
-    _, peak, _, (px, py) = cv2.minMaxLoc(score)
-    fx = _parabola(score[py, px - 1] if px > 0 else None, score[py, px],
-                   score[py, px + 1] if px + 1 < score.shape[1] else None)
-    fy = _parabola(score[py - 1, px] if py > 0 else None, score[py, px],
-                   score[py + 1, px] if py + 1 < score.shape[0] else None)
-    # shift s such that B_rect(x + s) = A_rect(x): s = (strip offset + peak) - template offset
-    s = np.array([sx0 + px + fx - tx0, sy0 + py + fy - ty0], dtype=float)
-    second = _second_peak(score, px, py, exclude=3)
     # fine: inverse-compositional LK on the weighted, zero-mean patch
-    s, sigma_px, zncc, iters, at = _lk_refine(gb, cam, rect, templ, weights, tx0, ty0, s, o)
+    s, sigma_px, zncc, iters, at = _lk_refine(gb, pair.camera, rect, c.templ, weights, c.tx0, c.ty0, c.shift, o)
     d = -float(s[0])
     ok = True
     reason = ""
@@ -308,11 +347,10 @@ def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None 
         ok, reason = False, f"weak match (ZNCC {zncc:.2f} < {o.min_quality})"
     elif abs(s[1]) > o.max_epipolar_px:
         ok, reason = False, f"off the epipolar line by {s[1]:.2f} px (check the shift / hand-eye)"
-    elif not (d_min - 2 <= d <= d_max + 2):
+    elif not (c.d_min - 2 <= d <= c.d_max + 2):
         ok, reason = False, f"disparity {d:.2f} px outside the table's range"
     sigma = math.hypot(sigma_px, o.sigma_floor_px)
-    extras = {"ncc_peak": float(peak), "ncc_second": float(second), "lk_iterations": iters,
-              "coarse_px": float(-(sx0 + px + fx - tx0))}
+    extras = {"ncc_peak": c.peak, "ncc_second": c.second, "lk_iterations": iters, "coarse_px": c.coarse_px}
     return _finish(rect, pair, det, d, sigma, zncc, float(s[1]), ok, reason, o.baseline_sigma_mm, extras, at)
 
 

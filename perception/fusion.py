@@ -21,14 +21,26 @@ controller re-captures, then skips), never a guess.
 from __future__ import annotations
 
 import math
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from perception.blur import BlurCheck, BlurOptions
+from perception.blur import BlurCheck, BlurOptions, PreparedImages
 from perception.cv_threads import opencv_single_threaded
-from perception.disparity import DisparityResult, MatchOptions, match_object, rectification
+from perception.disparity import (
+    CoarseMatch,
+    DisparityResult,
+    MatchOptions,
+    Rectification,
+    _gray,
+    coarse_match,
+    match_object,
+    rectification,
+)
 from perception.fis import FisOptions, SugenoFis
 from perception.knn import KnnOptions, XyzTable
 from perception.size_depth import SizeDepthResult, SizeOptions, outline_centre, size_depths
@@ -95,6 +107,40 @@ def snap_to_layer(surface_mm: float, sigma_mm: float, layer_depths_mm: list[floa
     return k + 1, "", off
 
 
+@dataclass
+class _Prepared:
+    """What the layer stage needs of the two images alone (:meth:`FusedLayerEstimator.prepare`)."""
+
+    grays: tuple[np.ndarray, np.ndarray]  # float32, for the blur check and the matcher
+    blur: PreparedImages | None
+    rect: Rectification | None  # of the pair's motion, for the matcher
+
+
+_worker: ThreadPoolExecutor | None = None
+_worker_lock = threading.Lock()
+
+
+def _prep_worker() -> ThreadPoolExecutor:
+    """One thread for every estimator's :meth:`FusedLayerEstimator.prepare` (started on first use)."""
+    global _worker
+    with _worker_lock:
+        if _worker is None:
+            _worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception-prep")
+        return _worker
+
+
+def _pair_key(pair: StereoPair) -> tuple[Any, ...]:
+    """What :meth:`FusedLayerEstimator.prepare`'s work depends on: the two images (by identity:
+    the daemon builds the pair anew for each stage around the same frames) and the motion."""
+    r = pair.rotation_ab
+    return (pair.image_a, pair.image_b, pair.camera, tuple(float(v) for v in pair.displacement_cam_mm),
+            None if r is None else np.asarray(r, float).tobytes())
+
+
+def _same_key(a: tuple[Any, ...], b: tuple[Any, ...]) -> bool:
+    return a[0] is b[0] and a[1] is b[1] and a[2:] == b[2:]
+
+
 class FusedLayerEstimator:
     """Known size + disparity, fused and checked (see the module docstring)."""
 
@@ -103,6 +149,7 @@ class FusedLayerEstimator:
     def __init__(self, options: FusedOptions | dict[str, Any] | None = None) -> None:
         self.opt = options if isinstance(options, FusedOptions) else FusedOptions.model_validate(options or {})
         self._tables: dict[Any, XyzTable] = {}
+        self._pending: tuple[tuple[Any, ...], Future[_Prepared]] | None = None
 
     def _table(self, pair: StereoPair) -> XyzTable:
         key = (pair.camera, tuple(pair.layer_depths_mm), self.opt.height_mm)
@@ -111,29 +158,56 @@ class FusedLayerEstimator:
                                           self.opt.knn.model_copy(update={"height_mm": self.opt.height_mm}))}
         return self._tables[key]
 
+    def prepare(self, pair: StereoPair) -> None:
+        """Start the work that needs only the two images (their grey copies, the blur check's
+        whole-image filters: about 3 ms of OpenCV per pair, which releases the GIL) on a worker
+        thread, so that it runs on the other core while the detector runs; :meth:`estimate` of
+        the same images takes it over (and without a ``prepare`` does it itself: the results
+        are the same). One pair is pending at a time; an error surfaces in :meth:`estimate`."""
+        self._pending = (_pair_key(pair), _prep_worker().submit(self._prepare_now, pair))
+
+    def _prepare_now(self, pair: StereoPair) -> _Prepared:
+        rect = (rectification(pair.camera, pair.displacement_cam_mm, pair.rotation_ab)
+                if "disparity" in self.opt.cues else None)
+        with opencv_single_threaded():
+            grays = (_gray(pair.image_a), _gray(pair.image_b))
+            blur = BlurCheck(self.opt.blur).prepare(list(grays)) if self.opt.blur_check else None
+        return _Prepared(grays, blur, rect)
+
+    def _prepared(self, pair: StereoPair) -> _Prepared:
+        """:meth:`prepare`'s result for this pair, or the same work done now."""
+        p, self._pending = self._pending, None
+        if p is not None and _same_key(p[0], _pair_key(pair)):
+            return p[1].result()
+        return self._prepare_now(pair)
+
     def estimate(self, pair: StereoPair, detections: list[Detection], calib: Any = None) -> list[Target]:
         """One Target per detection; targets not safely placed are ``ambiguous``.
 
         OpenCV runs on one thread meanwhile (:mod:`perception.cv_threads`: small patches)."""
+        prep = self._prepared(pair)
         with opencv_single_threaded():
-            return self._estimate(pair, detections)
+            return self._estimate(pair, detections, prep)
 
-    def _estimate(self, pair: StereoPair, detections: list[Detection]) -> list[Target]:
+    def _estimate(self, pair: StereoPair, detections: list[Detection], prep: _Prepared) -> list[Target]:
         import cv2
-
-        from perception.disparity import _gray
 
         o = self.opt
         cam = pair.camera
-        grays = (_gray(pair.image_a), _gray(pair.image_b))  # once, for the blur check and the matcher
-        verdict = BlurCheck(o.blur).check(list(grays), detections) if o.blur_check else None
-        rect = rectification(cam, pair.displacement_cam_mm, pair.rotation_ab) if "disparity" in o.cues else None
+        grays = prep.grays
+        verdict = BlurCheck(o.blur).check(list(grays), detections, prepared=prep.blur) if o.blur_check else None
+        rect = prep.rect
         targets = [d for d in detections if d.is_target]
         fis_cues = self._fis(pair, targets, {}) if o.fis_check != "off" else {}
         out: list[Target] = []
-        # known size of every target in one batched call (also gives the top faces for the matcher)
+        # known size of every target in one batched call (also gives the top faces for the matcher);
+        # meanwhile the matcher's first stage, which needs no top face, runs for every target on
+        # the worker thread (OpenCV on small patches: it releases the GIL the size fits hold)
         sharp = verdict is None or not verdict.blurred
+        coarse_job = (_prep_worker().submit(self._coarse, pair, targets, rect, grays)
+                      if sharp and targets and "disparity" in o.cues else None)
         sizes = dict(zip(map(id, targets), size_depths(pair.image_a, targets, cam, o.size), strict=True)) if sharp else {}
+        coarse = coarse_job.result() if coarse_job is not None else {}
         for det in detections:
             cues: dict[str, Any] = {}
             if verdict is not None:
@@ -160,7 +234,8 @@ class FusedLayerEstimator:
                         cv2.fillPoly(region, [np.round((np.asarray(det.contour_px) - [rx0, ry0]) * 16).astype(np.int32)],
                                      255, shift=4)
                     w_roi = (top_face_weights(region, sz.top_mask), rx0, ry0)
-                dr: DisparityResult = match_object(pair, det, o.match, weight_roi=w_roi, rect=rect, grays=grays)
+                dr: DisparityResult = match_object(pair, det, o.match, weight_roi=w_roi, rect=rect, grays=grays,
+                                                   coarse=coarse.get(id(det)))
                 cues["disparity"] = dr.to_dict()
                 if dr.ok:
                     est.append(("disparity", dr.depth_mm, dr.depth_sigma_mm))
@@ -225,6 +300,12 @@ class FusedLayerEstimator:
             xyz = (float(ray[0] * top), float(ray[1] * top), float(top))
             out.append(Target(det, top, layer, xyz, False, "", cues))  # type: ignore[arg-type]
         return out
+
+    def _coarse(self, pair: StereoPair, targets: list[Detection], rect: Rectification | None,
+                grays: tuple[np.ndarray, np.ndarray]) -> dict[int, CoarseMatch]:
+        """:func:`perception.disparity.coarse_match` of every target (on the worker thread)."""
+        with opencv_single_threaded():
+            return {id(d): coarse_match(pair, d, self.opt.match, rect=rect, grays=grays) for d in targets}
 
     def _centre(self, det: Detection, sz: SizeDepthResult, z: float, cam: Any) -> tuple[tuple[float, float], str]:
         """Where the fingers go (distorted pixels), or the region's centroid and why not.

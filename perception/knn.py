@@ -43,6 +43,15 @@ class GridIndex:
     def _cid(self, ijk: np.ndarray) -> np.ndarray:
         return (ijk[..., 0] * self.dims[1] + ijk[..., 1]) * self.dims[2] + ijk[..., 2]
 
+    def _cube(self, r: int) -> np.ndarray:
+        """Offsets of the (2r + 1)^3 cells around a cell, in ascending cell-id order (cached)."""
+        cubes: dict[int, np.ndarray] = self.__dict__.setdefault("_cubes", {})
+        if r not in cubes:
+            a = np.arange(-r, r + 1)
+            gi, gj, gk = np.meshgrid(a, a, a, indexing="ij")
+            cubes[r] = np.stack([gi.ravel(), gj.ravel(), gk.ravel()], axis=1)
+        return cubes[r]
+
     def query(self, q: Sequence[float]) -> tuple[int, float]:
         """Index and distance of the nearest point to ``q``."""
         qv = np.asarray(q, dtype=np.float64).reshape(3)
@@ -51,16 +60,16 @@ class GridIndex:
         r = 1
         max_r = int(self.dims.max()) + int(np.max(np.abs(c))) + 2
         while True:
-            lo = np.maximum(c - r, 0)
-            hi = np.minimum(c + r, self.dims - 1)
-            if np.all(hi >= lo):
-                gi, gj, gk = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1),
-                                         np.arange(lo[2], hi[2] + 1), indexing="ij")
-                cids = self._cid(np.stack([gi.ravel(), gj.ravel(), gk.ravel()], axis=1))
+            # the cube of cells around c, clipped to the grid (the cells inside, in id order)
+            ijk = c + self._cube(r)
+            ijk = ijk[((ijk >= 0) & (ijk < self.dims)).all(axis=1)]
+            if len(ijk):
+                cids = self._cid(ijk)
                 s, e = self.start[cids], self.start[cids + 1]
                 n = e - s
-                if n.sum() > 0:
-                    idx = self.order[np.repeat(s - np.cumsum(n) + n, n) + np.arange(n.sum())]
+                total = int(n.sum())
+                if total > 0:
+                    idx = self.order[np.repeat(s - np.cumsum(n) + n, n) + np.arange(total)]
                     d2 = np.sum((self.points[idx] - qv) ** 2, axis=1)
                     j = int(np.argmin(d2))
                     best = math.sqrt(float(d2[j]))

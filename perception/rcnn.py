@@ -19,6 +19,7 @@ No torchvision: it does not work with this CPU torch build; the CNN is plain ``t
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from dataclasses import dataclass
@@ -118,9 +119,9 @@ class Proposal:
         """x0, y0, x1, y1 (exclusive)."""
         return (self.x0, self.y0, self.x0 + self.roi.shape[1], self.y0 + self.roi.shape[0])
 
-    @property
+    @functools.cached_property
     def area(self) -> int:
-        """Pixels in the region."""
+        """Pixels in the region (counted once: the ROI is not changed after construction)."""
         return int(np.count_nonzero(self.roi))
 
     @property

@@ -186,6 +186,9 @@ def detect(ctx: CellContext) -> str:
         ctx.recorder.message("/monopick/detections", {"cycle": ctx.cycle.cycle, "detections": [],
                                                       "blank_image": True}, stamp_s=frame.stamp_s)
         return "blurred"
+    prepare = getattr(ctx.layers, "prepare", None)
+    if prepare is not None and len(ctx.cycle.frames) >= 2:
+        prepare(stereo_pair(ctx))  # the layer stage's images-only work runs beside the detector
     dets = ctx.detector.detect(frame.image)
     ctx.cycle.detections = dets
     ctx.recorder.message("/monopick/detections", {

@@ -58,3 +58,33 @@ def test_the_pair_check_scores_are_the_single_image_scores():
     want = (sharpness_ratio(pair.image_a, [d.box_px for d in dets]), sharpness_ratio(pair.image_a),
             sharpness_ratio(pair.image_b))
     assert v.scores == pytest.approx(want, rel=1e-5)
+
+
+def test_the_score_is_laplacian_variance_over_central_difference_gradient_energy():
+    import cv2
+
+    sharp, _, _ = synthetic_pair(OBJS, seed=3)
+    g = cv2.GaussianBlur(cv2.cvtColor(sharp.image_a, cv2.COLOR_BGR2GRAY).astype(np.float64), (0, 0), 1.0)
+    inner = (slice(1, -1), slice(1, -1))
+    lap = g[:-2, 1:-1] + g[2:, 1:-1] + g[1:-1, :-2] + g[1:-1, 2:] - 4.0 * g[inner]
+    dx = (g[:, 2:] - g[:, :-2]) / 2.0  # central differences, smoothed across by [1, 2, 1] / 4
+    dy = (g[2:, :] - g[:-2, :]) / 2.0
+    gx = (dx[:-2, :] + 2.0 * dx[1:-1, :] + dx[2:, :]) / 4.0
+    gy = (dy[:, :-2] + 2.0 * dy[:, 1:-1] + dy[:, 2:]) / 4.0
+    want = lap.var() / np.mean(gx * gx + gy * gy)
+    assert sharpness_ratio(sharp.image_a) == pytest.approx(want, rel=2e-3)
+
+
+def test_prepared_maps_give_the_same_verdict_as_a_check_from_scratch():
+    from perception.rcnn import detection_from_mask
+
+    for blur_px in (0.0, 8.0):
+        pair, va, _ = synthetic_pair(OBJS, seed=4, motion_blur_px=blur_px)
+        dets = [detection_from_mask(m, "junction_box_cover", 0.99) for m in va.masks]
+        check = BlurCheck()
+        prepared = check.prepare([pair.image_a, pair.image_b])
+        assert prepared is not None and len(prepared.maps) == 2
+        a = check.check([pair.image_a, pair.image_b], dets, prepared=prepared)
+        b = check.check([pair.image_a, pair.image_b], dets)
+        assert (a.blurred, a.scores, a.reason) == (b.blurred, b.scores, b.reason)
+    assert BlurCheck(BlurOptions(metric="variance")).prepare([pair.image_a]) is None

@@ -7,6 +7,7 @@ from perception.bench import C920_640, LAYERS_MM, SynthObject, synthetic_pair
 from perception.disparity import (
     MatchOptions,
     block_match,
+    coarse_match,
     dense_object_disparity,
     depth_from_disparity_mm,
     match_object,
@@ -140,3 +141,15 @@ def test_the_frame_disparity_map_clusters_like_the_per_object_one():
         a, b = object_from_frame(pair, d, frame), dense_object_disparity(pair, d)
         assert a.ok and b.ok
         assert abs(a.disparity_px - b.disparity_px) <= 1.0
+
+
+def test_a_coarse_match_done_earlier_gives_the_same_result():
+    objs = [SynthObject(-90.0, -40.0, 2, 20.0), SynthObject(40.0, 50.0, 4, -35.0)]
+    pair, va, _ = synthetic_pair(objs, displacement_mm=(30.0, 2.0, -1.5), seed=5)
+    for i in range(len(objs)):
+        w = va.top_masks[i].astype(np.uint8) * 255
+        c = coarse_match(pair, _det(va, i))
+        a = match_object(pair, _det(va, i), weight_mask=w, coarse=c)
+        b = match_object(pair, _det(va, i), weight_mask=w)
+        assert a.ok and a == b
+        assert c.coarse_px == pytest.approx(a.disparity_px, abs=0.5)  # the coarse peak, then LK

@@ -141,3 +141,46 @@ def test_a_cover_with_a_hidden_side_is_picked_at_its_top_face_not_its_region_cen
     assert not t.ambiguous and t.layer == 3, t.reason
     assert t.xyz_cam_mm[0] == pytest.approx(o.x_mm, abs=0.7)
     assert t.xyz_cam_mm[1] == pytest.approx(o.y_mm, abs=0.7)
+
+
+def _summary(targets):
+    return [(t.layer, t.ambiguous, repr(t.depth_mm), t.reason, t.xyz_cam_mm, repr(t.cues)) for t in targets]
+
+
+def test_prepare_beside_the_detector_gives_the_same_targets():
+    pair, va, _ = synthetic_pair(OBJS, displacement_mm=(30.0, 1.0, -0.5), seed=12)
+    dets = _dets(va, OBJS, {1: NON_TARGET})
+    est = FusedLayerEstimator()
+    want = _summary(est.estimate(pair, dets))
+    est.prepare(pair)
+    assert _summary(est.estimate(pair, dets)) == want
+    # the daemon builds a new pair object around the same captures for the layer stage
+    est.prepare(pair)
+    again = type(pair)(**{k: getattr(pair, k) for k in pair.__dataclass_fields__})
+    assert _summary(est.estimate(again, dets)) == want
+
+
+def test_work_prepared_for_other_images_or_another_motion_is_not_used():
+    pair, va, _ = synthetic_pair(OBJS[:3], displacement_mm=(30.0, 0.0, 0.0), seed=13)
+    other, _, _ = synthetic_pair(OBJS[2:], displacement_mm=(30.0, 0.0, 0.0), seed=14)
+    dets = _dets(va, OBJS[:3])
+    est = FusedLayerEstimator()
+    want = _summary(FusedLayerEstimator().estimate(pair, dets))
+    est.prepare(other)
+    assert _summary(est.estimate(pair, dets)) == want
+    # the motion changed after the prepare (a corrected shift): the stale rectification is not used
+    est.prepare(pair)
+    pair.displacement_cam_mm = (36.0, 0.0, 0.0)
+    out = _summary(est.estimate(pair, dets))
+    assert out == _summary(FusedLayerEstimator().estimate(pair, dets)) != want
+
+
+def test_an_error_in_the_prepared_work_surfaces_in_estimate():
+    pair, va, _ = synthetic_pair(OBJS[:2], displacement_mm=(30.0, 0.0, 0.0), seed=15)
+    pair.displacement_cam_mm = (0.0, 0.0, 0.0)  # no baseline: nothing to rectify
+    est = FusedLayerEstimator()
+    est.prepare(pair)
+    with pytest.raises(ValueError, match="coincide"):
+        est.estimate(pair, _dets(va, OBJS[:2]))
+    with pytest.raises(ValueError, match="coincide"):  # the same without a prepare
+        est.estimate(pair, _dets(va, OBJS[:2]))

@@ -340,3 +340,40 @@ def test_a_held_part_resets_the_count_of_empty_pinches():
     gripper.pinch = lambda **kw: GraspResult.HELD  # type: ignore[method-assign]  # the fake opens empty
     assert actions.pinch(ctx) == "pinched" and ctx.cycle.holding
     assert ctx.counters.empty_in_a_row == 0
+
+
+# ---- detect and layer -------------------------------------------------------------------------
+def test_detect_starts_the_layer_stages_image_work_on_the_cycles_two_captures_first():
+    seen: list[str] = []
+
+    class Layers:
+        def prepare(self, pair):
+            seen.append("prepare")
+            self.pair = pair
+
+    class Detector:
+        def detect(self, image):
+            seen.append("detect")
+            return []
+
+    ctx, _, _, _ = _ctx()
+    ctx.detector, ctx.layers = Detector(), Layers()
+    a, b = _frame(1, 1.0, 1), _frame(2, 2.0, 2)
+    ctx.cycle.frames = [a, b]
+    assert actions.detect(ctx) == "tray_empty"
+    assert seen == ["prepare", "detect"]
+    assert ctx.layers.pair.image_a is a.image and ctx.layers.pair.image_b is b.image
+    # the layer stage's pair is built anew from the same captures: an estimator matches it by them
+    again = actions.stereo_pair(ctx)
+    assert again.image_a is a.image and again.displacement_cam_mm == ctx.layers.pair.displacement_cam_mm
+
+
+def test_detect_works_with_an_estimator_that_has_no_prepare():
+    class Detector:
+        def detect(self, image):
+            return []
+
+    ctx, _, _, _ = _ctx()
+    ctx.detector, ctx.layers = Detector(), object()
+    ctx.cycle.frames = [_frame(1, 1.0, 1), _frame(2, 2.0, 2)]
+    assert actions.detect(ctx) == "tray_empty"
