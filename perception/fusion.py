@@ -29,7 +29,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from perception.blur import BlurCheck, BlurOptions, PreparedImages
+from perception.blur import BlurCheck, BlurOptions, BlurVerdict, PreparedImages
 from perception.cv_threads import opencv_single_threaded
 from perception.disparity import (
     CoarseMatch,
@@ -195,19 +195,27 @@ class FusedLayerEstimator:
         o = self.opt
         cam = pair.camera
         grays = prep.grays
-        verdict = BlurCheck(o.blur).check(list(grays), detections, prepared=prep.blur) if o.blur_check else None
         rect = prep.rect
         targets = [d for d in detections if d.is_target]
+        # on the worker thread: the blur verdict over the detections' boxes, then (sharp) the
+        # matcher's first stage of every target, which needs no top face (OpenCV on small
+        # patches: it releases the GIL that the size fits here hold). The size fits of every
+        # target run meanwhile in one batched call (they also give the matcher its top faces);
+        # on a blurred pair they are thrown away, as if never run
+        job = _prep_worker().submit(self._verdict_and_coarse, pair, detections, targets, prep) if targets else None
         fis_cues = self._fis(pair, targets, {}) if o.fis_check != "off" else {}
-        out: list[Target] = []
-        # known size of every target in one batched call (also gives the top faces for the matcher);
-        # meanwhile the matcher's first stage, which needs no top face, runs for every target on
-        # the worker thread (OpenCV on small patches: it releases the GIL the size fits hold)
+        fitted: list[SizeDepthResult] = []
+        fit_error: Exception | None = None
+        try:
+            fitted = size_depths(pair.image_a, targets, cam, o.size) if targets else []
+        except Exception as e:  # noqa: BLE001 - raised below only if the pair is sharp
+            fit_error = e
+        verdict, coarse = job.result() if job is not None else (self._verdict(detections, prep), {})
         sharp = verdict is None or not verdict.blurred
-        coarse_job = (_prep_worker().submit(self._coarse, pair, targets, rect, grays)
-                      if sharp and targets and "disparity" in o.cues else None)
-        sizes = dict(zip(map(id, targets), size_depths(pair.image_a, targets, cam, o.size), strict=True)) if sharp else {}
-        coarse = coarse_job.result() if coarse_job is not None else {}
+        if sharp and fit_error is not None:
+            raise fit_error
+        sizes = dict(zip(map(id, targets), fitted, strict=True)) if sharp else {}
+        out: list[Target] = []
         for det in detections:
             cues: dict[str, Any] = {}
             if verdict is not None:
@@ -301,11 +309,22 @@ class FusedLayerEstimator:
             out.append(Target(det, top, layer, xyz, False, "", cues))  # type: ignore[arg-type]
         return out
 
-    def _coarse(self, pair: StereoPair, targets: list[Detection], rect: Rectification | None,
-                grays: tuple[np.ndarray, np.ndarray]) -> dict[int, CoarseMatch]:
-        """:func:`perception.disparity.coarse_match` of every target (on the worker thread)."""
+    def _verdict(self, detections: list[Detection], prep: _Prepared) -> BlurVerdict | None:
+        """The blur check of the pair (None when it is off)."""
+        if not self.opt.blur_check:
+            return None
+        return BlurCheck(self.opt.blur).check(list(prep.grays), detections, prepared=prep.blur)
+
+    def _verdict_and_coarse(self, pair: StereoPair, detections: list[Detection], targets: list[Detection],
+                            prep: _Prepared) -> tuple[BlurVerdict | None, dict[int, CoarseMatch]]:
+        """On the worker thread: the blur verdict, then, if sharp, every target's
+        :func:`perception.disparity.coarse_match`."""
         with opencv_single_threaded():
-            return {id(d): coarse_match(pair, d, self.opt.match, rect=rect, grays=grays) for d in targets}
+            verdict = self._verdict(detections, prep)
+            if (verdict is not None and verdict.blurred) or "disparity" not in self.opt.cues:
+                return verdict, {}
+            return verdict, {id(d): coarse_match(pair, d, self.opt.match, rect=prep.rect, grays=prep.grays)
+                             for d in targets}
 
     def _centre(self, det: Detection, sz: SizeDepthResult, z: float, cam: Any) -> tuple[tuple[float, float], str]:
         """Where the fingers go (distorted pixels), or the region's centroid and why not.

@@ -184,3 +184,18 @@ def test_an_error_in_the_prepared_work_surfaces_in_estimate():
         est.estimate(pair, _dets(va, OBJS[:2]))
     with pytest.raises(ValueError, match="coincide"):  # the same without a prepare
         est.estimate(pair, _dets(va, OBJS[:2]))
+
+
+def test_the_size_fits_run_beside_the_blur_check_and_count_only_on_a_sharp_pair(monkeypatch):
+    import perception.fusion as fusion
+
+    def broken(*a, **k):
+        raise RuntimeError("size fit failed")
+
+    monkeypatch.setattr(fusion, "size_depths", broken)
+    blurred, vb, _ = synthetic_pair(OBJS[:2], seed=12, motion_blur_px=14.0)
+    out = FusedLayerEstimator().estimate(blurred, _dets(vb, OBJS[:2]))
+    assert all(t.ambiguous and "blurred" in t.reason for t in out)  # as if the fits never ran
+    sharp, vs, _ = synthetic_pair(OBJS[:2], seed=12)
+    with pytest.raises(RuntimeError, match="size fit failed"):
+        FusedLayerEstimator().estimate(sharp, _dets(vs, OBJS[:2]))
