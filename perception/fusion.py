@@ -21,8 +21,7 @@ controller re-captures, then skips), never a guess.
 from __future__ import annotations
 
 import math
-import threading
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -45,6 +44,7 @@ from perception.fis import FisOptions, SugenoFis
 from perception.knn import KnnOptions, XyzTable
 from perception.size_depth import SizeDepthResult, SizeOptions, outline_centre, size_depths
 from perception.types import Detection, StereoPair, Target
+from perception.worker import worker
 
 Cue = Literal["size", "disparity"]
 
@@ -116,19 +116,6 @@ class _Prepared:
     rect: Rectification | None  # of the pair's motion, for the matcher
 
 
-_worker: ThreadPoolExecutor | None = None
-_worker_lock = threading.Lock()
-
-
-def _prep_worker() -> ThreadPoolExecutor:
-    """One thread for every estimator's :meth:`FusedLayerEstimator.prepare` (started on first use)."""
-    global _worker
-    with _worker_lock:
-        if _worker is None:
-            _worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception-prep")
-        return _worker
-
-
 def _pair_key(pair: StereoPair) -> tuple[Any, ...]:
     """What :meth:`FusedLayerEstimator.prepare`'s work depends on: the two images (by identity:
     the daemon builds the pair anew for each stage around the same frames) and the motion."""
@@ -164,7 +151,7 @@ class FusedLayerEstimator:
         thread, so that it runs on the other core while the detector runs; :meth:`estimate` of
         the same images takes it over (and without a ``prepare`` does it itself: the results
         are the same). One pair is pending at a time; an error surfaces in :meth:`estimate`."""
-        self._pending = (_pair_key(pair), _prep_worker().submit(self._prepare_now, pair))
+        self._pending = (_pair_key(pair), worker().submit(self._prepare_now, pair))
 
     def _prepare_now(self, pair: StereoPair) -> _Prepared:
         rect = (rectification(pair.camera, pair.displacement_cam_mm, pair.rotation_ab)
@@ -202,7 +189,7 @@ class FusedLayerEstimator:
         # patches: it releases the GIL that the size fits here hold). The size fits of every
         # target run meanwhile in one batched call (they also give the matcher its top faces);
         # on a blurred pair they are thrown away, as if never run
-        job = _prep_worker().submit(self._verdict_and_coarse, pair, detections, targets, prep) if targets else None
+        job = worker().submit(self._verdict_and_coarse, pair, detections, targets, prep) if targets else None
         fis_cues = self._fis(pair, targets, {}) if o.fis_check != "off" else {}
         fitted: list[SizeDepthResult] = []
         fit_error: Exception | None = None
