@@ -39,18 +39,18 @@ class GridIndex:
         self.order = np.argsort(cid, kind="stable")
         counts = np.bincount(cid, minlength=int(np.prod(self.dims)))
         self.start = np.concatenate([[0], np.cumsum(counts)])
+        self._cubes: dict[int, np.ndarray] = {}
 
     def _cid(self, ijk: np.ndarray) -> np.ndarray:
         return (ijk[..., 0] * self.dims[1] + ijk[..., 1]) * self.dims[2] + ijk[..., 2]
 
     def _cube(self, r: int) -> np.ndarray:
         """Offsets of the (2r + 1)^3 cells around a cell, in ascending cell-id order (cached)."""
-        cubes: dict[int, np.ndarray] = self.__dict__.setdefault("_cubes", {})
-        if r not in cubes:
+        if r not in self._cubes:
             a = np.arange(-r, r + 1)
             gi, gj, gk = np.meshgrid(a, a, a, indexing="ij")
-            cubes[r] = np.stack([gi.ravel(), gj.ravel(), gk.ravel()], axis=1)
-        return cubes[r]
+            self._cubes[r] = np.stack([gi.ravel(), gj.ravel(), gk.ravel()], axis=1)
+        return self._cubes[r]
 
     def query(self, q: Sequence[float]) -> tuple[int, float]:
         """Index and distance of the nearest point to ``q``."""
