@@ -32,13 +32,9 @@ def laplacian_variance(image: np.ndarray, boxes: Sequence[tuple[float, float, fl
     if presmooth_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), presmooth_sigma_px)
     lap = cv2.Laplacian(g, cv2.CV_32F, ksize=1)
-    if not boxes:
+    mask = _box_mask(gray.shape, boxes, margin_px)
+    if mask is None:
         return float(lap[1:-1, 1:-1].var())
-    h, w = gray.shape
-    mask = np.zeros((h, w), bool)
-    for x0, y0, x1, y1 in boxes:
-        mask[max(1, int(y0) - margin_px):min(h - 1, int(y1) + margin_px + 1),
-             max(1, int(x0) - margin_px):min(w - 1, int(x1) + margin_px + 1)] = True
     vals = lap[mask]
     return float(vals.var()) if vals.size > 1 else 0.0
 

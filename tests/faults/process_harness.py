@@ -17,7 +17,7 @@ must be recoverable (the loss bound of one flush interval is tests/recording/tes
 ``SIGNAL2`` (only ``TERM``) is a second SIGTERM at the next motion after the first signal: the
 "stop at once" path.
 
-Imported, the module gives the tests their pieces: a notify-socket collector, the config of a
+Imported, the module gives the tests their pieces (with tests/notify_socket.py): the config of a
 process scenario, a runner that starts the launcher and waits for it, and log readers.
 """
 
@@ -27,7 +27,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -35,7 +34,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # a script too (the launcher): the tests' own imports only for annotations
+    from tests.notify_socket import NotifySocket
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve()
@@ -182,51 +184,6 @@ def launch(argv: list[str]) -> int:
 
 
 # ---------------------------------------------------------------------------- the tests' side
-class Notify:
-    """A bound AF_UNIX datagram socket standing in for systemd's notify socket."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(path))
-        self.messages: list[dict[str, str]] = []
-
-    def drain(self, timeout_s: float = 0.0) -> list[dict[str, str]]:
-        """Read what arrived, waiting up to ``timeout_s`` for the first datagram."""
-        self.sock.settimeout(max(timeout_s, 0.0001))
-        while True:
-            try:
-                data = self.sock.recv(65536)
-            except (TimeoutError, BlockingIOError):
-                return self.messages
-            self.messages.append(dict(ln.split("=", 1) for ln in data.decode().splitlines() if "=" in ln))
-            self.sock.settimeout(0.0001)
-
-    def wait_for(self, pred: Callable[[dict[str, str]], bool], *, timeout_s: float,
-                 alive: Callable[[], bool] = lambda: True) -> dict[str, str]:
-        """The first message with ``pred`` true; fails after ``timeout_s`` or when not ``alive``."""
-        deadline = time.monotonic() + timeout_s
-        seen = 0
-        while time.monotonic() < deadline:
-            self.drain(0.1)
-            for m in self.messages[seen:]:
-                if pred(m):
-                    return m
-            seen = len(self.messages)
-            if not alive():
-                self.drain()
-                for m in self.messages[seen:]:
-                    if pred(m):
-                        return m
-                raise AssertionError(f"the process ended first; notify messages {self.messages}")
-        raise AssertionError(f"not within {timeout_s} s; notify messages {self.messages}")
-
-    def close(self) -> None:
-        self.sock.close()
-        with contextlib.suppress(OSError):
-            self.path.unlink()
-
-
 def config_data(**overrides: Any) -> dict[str, Any]:
     """config/sim.yaml (the real serial drivers on the emulators) with a small tray, JSON logs
     and a short flush interval; ``overrides`` replace top-level sections."""
@@ -278,7 +235,7 @@ class ProcessRun:
 class Session:
     """A running serve process, as a test script drives it (after READY)."""
 
-    def __init__(self, proc: subprocess.Popen[str], notify: Notify, sock: Path, stderr: Path) -> None:
+    def __init__(self, proc: subprocess.Popen[str], notify: NotifySocket, sock: Path, stderr: Path) -> None:
         self.proc, self.notify, self.sock, self.stderr = proc, notify, sock, stderr
 
     def alive(self) -> bool:
@@ -315,7 +272,7 @@ def _start_then_wait(s: Session) -> None:
     assert reply.get("ok") is True, reply
 
 
-def serve(*, config: Path, log_dir: Path, sock: Path, notify: Notify, cwd: Path,
+def serve(*, config: Path, log_dir: Path, sock: Path, notify: NotifySocket, cwd: Path,
           fire: tuple[str, ...] | None = None, script: Callable[[Session], Any] | None = _start_then_wait,
           seed: int = 11, timeout_s: float = 120.0, preexec_fn: Callable[[], Any] | None = None,
           ready: bool = True) -> ProcessRun:

@@ -42,7 +42,6 @@ from tests.faults.process_harness import (
     MOTION_STATES,
     ROOT,
     FlushCounter,
-    Notify,
     ProcessRun,
     Session,
     config_data,
@@ -52,6 +51,7 @@ from tests.faults.process_harness import (
     without_dac_override,
     write_config,
 )
+from tests.notify_socket import NotifySocket
 
 SIM = yaml.safe_load((ROOT / "config" / "sim.yaml").read_text())
 HOME = [float(v) for v in SIM["cycle"]["home_pose"]]
@@ -64,7 +64,7 @@ ERROR_EVENTS = {"run_crashed", "action_exception", "transition_error", "safe_sta
 def cell(tmp_path: Path) -> Iterator[dict[str, Any]]:
     """A config, a log folder, a notify socket and a control-socket path (short: AF_UNIX)."""
     short = Path(tempfile.mkdtemp(prefix="mpf-"))
-    notify = Notify(short / "notify")
+    notify = NotifySocket(short / "notify")
     yield {"config": write_config(tmp_path / "cell.yaml"), "log_dir": tmp_path / "logs",
            "sock": short / "ctl.sock", "notify": notify, "cwd": tmp_path}
     notify.close()
