@@ -215,7 +215,8 @@ def _rect_box(rect: Rectification, camera: CameraModel, det: Detection) -> tuple
 
 def _finish(rect: Rectification, pair: StereoPair, det: Detection, d: float, sigma_px: float,
             quality: float, epi: float, ok: bool, reason: str, baseline_sigma_mm: float,
-            extras: dict[str, Any], at_rect_px: tuple[float, float] | None = None) -> DisparityResult:
+            extras: dict[str, Any], at_rect_px: tuple[float, float] | None = None,
+            centroid_ray: np.ndarray | None = None) -> DisparityResult:
     """Triangulate at ``at_rect_px`` (where the disparity was measured; default the centroid).
 
     Where it was measured matters when the baseline has a z component: the rectified views are
@@ -232,8 +233,8 @@ def _finish(rect: Rectification, pair: StereoPair, det: Detection, d: float, sig
     p = rect.triangulate(at_rect_px[0], at_rect_px[1], d)
     z = float(p[2])
     sig_z = math.hypot(z * z / (rect.f_px * rect.baseline_mm) * sigma_px, z * baseline_sigma_mm / rect.baseline_mm)
-    xyz = pair.camera.backproject(np.array([det.centroid_px]), z)[0]
-    return DisparityResult(ok, float(d), float(sigma_px), z, sig_z, (float(xyz[0]), float(xyz[1]), z),
+    ray = pair.camera.undistort_pixels(np.array([det.centroid_px]))[0] if centroid_ray is None else centroid_ray
+    return DisparityResult(ok, float(d), float(sigma_px), z, sig_z, (float(ray[0] * z), float(ray[1] * z), z),
                            float(quality), float(epi), reason, extras)
 
 
@@ -256,6 +257,11 @@ class CoarseMatch:
     coarse_px: float  # the disparity the coarse stage found
     d_min: float  # the table's disparity range
     d_max: float
+    # what the LK refinement needs that depends on no weights, computed here (on the worker, in
+    # the layer stage): the template's gradients and the first warp of image B, at ``shift``
+    grad: tuple[np.ndarray, np.ndarray] | None = None  # (d/dx, d/dy), float64
+    warp: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (map x, map y, B warped, float64)
+    centroid_ray: np.ndarray | None = None  # the detection's centroid, undistorted (normalised x, y)
 
 
 def coarse_match(pair: StereoPair, det: Detection, options: MatchOptions | None = None, *,
@@ -295,8 +301,12 @@ def coarse_match(pair: StereoPair, det: Detection, options: MatchOptions | None 
     # shift s such that B_rect(x + s) = A_rect(x): s = (strip offset + peak) - template offset
     shift = np.array([sx0 + px + fx - tx0, sy0 + py + fy - ty0], dtype=float)
     second = _second_peak(score, px, py, exclude=3)
+    gy, gx = (np.asarray(g) for g in np.gradient(templ.astype(np.float64)))
+    mxw, myw = rect.grid_maps(cam, tx0 + shift[0], ty0 + shift[1], tw, th, view="b")
     return CoarseMatch(templ, mxa, mya, tx0, ty0, shift, float(peak), float(second),
-                       float(-(sx0 + px + fx - tx0)), d_min, d_max)
+                       float(-(sx0 + px + fx - tx0)), d_min, d_max, (gx, gy),
+                       (mxw, myw, _remap(gb, mxw, myw).astype(np.float64)),
+                       cam.undistort_pixels(np.array([det.centroid_px]))[0])
 
 
 def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None = None, *,
@@ -337,7 +347,7 @@ def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None 
         return _finish(rect, pair, det, float("nan"), float("inf"), 0.0, 0.0, False, "empty patch",
                        o.baseline_sigma_mm, {})
     # fine: inverse-compositional LK on the weighted, zero-mean patch
-    s, sigma_px, zncc, iters, at = _lk_refine(gb, pair.camera, rect, c.templ, weights, c.tx0, c.ty0, c.shift, o)
+    s, sigma_px, zncc, iters, at = _lk_refine(gb, pair.camera, rect, c, weights, o)
     d = -float(s[0])
     ok = True
     reason = ""
@@ -351,7 +361,8 @@ def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None 
         ok, reason = False, f"disparity {d:.2f} px outside the table's range"
     sigma = math.hypot(sigma_px, o.sigma_floor_px)
     extras = {"ncc_peak": c.peak, "ncc_second": c.second, "lk_iterations": iters, "coarse_px": c.coarse_px}
-    return _finish(rect, pair, det, d, sigma, zncc, float(s[1]), ok, reason, o.baseline_sigma_mm, extras, at)
+    return _finish(rect, pair, det, d, sigma, zncc, float(s[1]), ok, reason, o.baseline_sigma_mm, extras, at,
+                   c.centroid_ray)
 
 
 def _parabola(lo: float | None, mid: float, hi: float | None) -> float:
@@ -370,16 +381,16 @@ def _second_peak(score: np.ndarray, px: int, py: int, *, exclude: int) -> float:
     return float(s.max()) if s.size else -1.0
 
 
-def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, templ: np.ndarray,
-               weights: np.ndarray, tx0: int, ty0: int, s0: np.ndarray,
-               o: MatchOptions) -> tuple[np.ndarray, float, float, int, tuple[float, float] | None]:
-    """Translation-only inverse-compositional Gauss-Newton.
+def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, c: CoarseMatch,
+               weights: np.ndarray, o: MatchOptions) -> tuple[np.ndarray, float, float, int, tuple[float, float] | None]:
+    """Translation-only inverse-compositional Gauss-Newton from the coarse match ``c``.
 
     Returns (s, sigma_x, zncc, iterations, the rectified point the x shift belongs to: the
     centroid of the weighted x-gradient energy).
     """
+    templ, tx0, ty0, s0 = c.templ, c.tx0, c.ty0, c.shift
     th, tw = templ.shape
-    gy, gx = np.gradient(templ.astype(np.float64))
+    gx, gy = c.grad if c.grad is not None else np.gradient(templ.astype(np.float64))[::-1]
     w = weights.astype(np.float64)
     sw = w.sum()
     # zero-mean (weighted) template gradients: the mean is removed from both sides each step
@@ -408,8 +419,11 @@ def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, templ: np.
     converged = False
     mx = my = bw = np.zeros(0)
     for iters in range(1, o.lk_iterations + 1):  # noqa: B007 - the count is reported
-        mx, my = rect.grid_maps(cam, tx0 + s[0], ty0 + s[1], tw, th, view="b")
-        bw = _remap(gb, mx, my).astype(np.float64)
+        if iters == 1 and c.warp is not None:  # at s0: done with the coarse match
+            mx, my, bw = c.warp
+        else:
+            mx, my = rect.grid_maps(cam, tx0 + s[0], ty0 + s[1], tw, th, view="b")
+            bw = _remap(gb, mx, my).astype(np.float64)
         mb = np.sum(w * bw) / sw
         jte = np.array([np.sum(wjx * bw) - mb * sjx, np.sum(wjy * bw) - mb * sjy]) - jt0
         delta = h_inv @ jte

@@ -112,6 +112,19 @@ def _median(a: np.ndarray) -> float:
     return float(p[k]) if n % 2 else float(0.5 * (p[k - 1] + p[k]))
 
 
+def _order_stat_u8(v: np.ndarray, q: float, *, median: bool = False) -> float:
+    """Of uint8 values: the ``int(q (n - 1))``-th smallest, or (``median``) the median as
+    :func:`_median` gives it; by a histogram (a partition of thousands of values costs more)."""
+    n = len(v)
+    cum = np.cumsum(np.bincount(v, minlength=256))
+    def kth(k: int) -> float:
+        return float(np.searchsorted(cum, k, side="right"))
+    if not median:
+        return kth(int(q * (n - 1)))
+    k = n // 2
+    return kth(k) if n % 2 else 0.5 * (kth(k - 1) + kth(k))
+
+
 def _fit_line(pts: np.ndarray, *, robust: bool = True) -> tuple[np.ndarray, np.ndarray, float, int]:
     """Total-least-squares line (point, unit normal, residual std, n), one 3-MAD rejection pass
     (``robust=False``: none; enough to place the second pass's profiles)."""
@@ -134,8 +147,14 @@ def _fit_line(pts: np.ndarray, *, robust: bool = True) -> tuple[np.ndarray, np.n
 
 def _group_median(vals: np.ndarray, group: np.ndarray, k: int) -> np.ndarray:
     """Median of ``vals`` per group 0..k-1 (NaN for an empty group), one sort for all groups."""
-    order = np.lexsort((vals, group))
-    v = vals[order]
+    n = len(vals)
+    # sorted by (group, value): the values' ranks under the group index make one integer key
+    # (an integer sort and one argsort cost half of np.lexsort's two stable passes; ties do
+    # not change the values picked)
+    by_value = np.argsort(vals)
+    rank = np.empty(n, np.int64)
+    rank[by_value] = np.arange(n)
+    v = vals[by_value][np.sort(group.astype(np.int64) * n + rank) % max(n, 1)]
     counts = np.bincount(group, minlength=k)
     starts = np.cumsum(counts) - counts
     lo = np.minimum(starts + np.maximum(counts - 1, 0) // 2, max(len(v) - 1, 0))
@@ -156,7 +175,10 @@ def _moment_lines(pts: np.ndarray, group: np.ndarray, w: np.ndarray, k: int) -> 
     syy = np.bincount(group, weights=w * dy * dy, minlength=k)
     sxy = np.bincount(group, weights=w * dx * dy, minlength=k)
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # each line's direction (major axis)
-    return np.column_stack([cx, cy]), np.column_stack([-np.sin(theta), np.cos(theta)]), cnt
+    c, n = np.empty((k, 2)), np.empty((k, 2))
+    c[:, 0], c[:, 1] = cx, cy
+    n[:, 0], n[:, 1] = -np.sin(theta), np.cos(theta)
+    return c, n, cnt
 
 
 def _fit_lines(pts: np.ndarray, group: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -183,25 +205,21 @@ def _fit_lines(pts: np.ndarray, group: np.ndarray, k: int) -> tuple[np.ndarray, 
     return c, n, sd, cnt.astype(int)
 
 
-def _strong_minima(der: np.ndarray, strength: float) -> list[int]:
-    """Indices of the local minima of ``der`` below ``-strength``, in order."""
-    return [j for j in range(1, len(der) - 1)
-            if der[j] < -strength and der[j] <= der[j - 1] and der[j] < der[j + 1]]
-
-
 @dataclass
 class _Outline:
     """One target between the batched steps of :func:`size_depths`: its ROI (grey, at
-    ``(rx0, ry0)``), contrast, the minimum-area rectangle's centre (ROI coordinates) and per side
-    the pass-1 base points and outward normal."""
+    ``(rx0, ry0)``), contrast, the minimum-area rectangle's centre (ROI coordinates), the pass-1
+    base points of all four sides (in side order), each point's side, and each side's outward
+    normal."""
 
     rx0: int
     ry0: int
     roi: np.ndarray
     contrast: float
     centre: np.ndarray
-    bases: list[np.ndarray]
-    normals: list[np.ndarray]
+    bases: np.ndarray  # N x 2
+    side: np.ndarray  # N, 0..3
+    normals: np.ndarray  # 4 x 2
 
 
 def size_depth(image: np.ndarray, det: Detection, camera: CameraModel,
@@ -249,7 +267,8 @@ def _outline(image: np.ndarray, det: Detection, o: SizeOptions) -> _Outline | Si
         return _fail("region touches the image border")
     # grey of the ROI only (a whole-image conversion per target was a third of this function)
     sub = image[ry0:ry1, rx0:rx1]
-    roi = (cv2.cvtColor(sub, cv2.COLOR_BGR2GRAY) if sub.ndim == 3 else sub).astype(np.float32)
+    g = cv2.cvtColor(sub, cv2.COLOR_BGR2GRAY) if sub.ndim == 3 else sub
+    roi = g.astype(np.float32)
     region = np.zeros(roi.shape, np.uint8)
     if det.contour_px is not None and len(det.contour_px) >= 3:
         cnt = np.round((np.asarray(det.contour_px, float) - [rx0, ry0]) * 16).astype(np.int32)
@@ -259,10 +278,14 @@ def _outline(image: np.ndarray, det: Detection, o: SizeOptions) -> _Outline | Si
     ring = cv2.dilate(region, np.ones((5, 5), np.uint8)) == 0
     if region.sum() == 0 or ring.sum() < 10:
         return _fail("empty region")
-    inside = roi[region > 0]
-    k90 = int(0.9 * (len(inside) - 1))  # the 90th percentile and the median by partition
-    top_level = float(np.partition(inside, k90)[k90])
-    table_level = _median(roi[ring])
+    if g.dtype == np.uint8:  # the 90th percentile and the median from histograms (the same values)
+        top_level = _order_stat_u8(g[region > 0], 0.9)
+        table_level = _order_stat_u8(g[ring], 0.5, median=True)
+    else:
+        inside = roi[region > 0]
+        k90 = int(0.9 * (len(inside) - 1))
+        top_level = float(np.partition(inside, k90)[k90])
+        table_level = _median(roi[ring])
     contrast = top_level - table_level
     if contrast < 15.0:
         return _fail(f"too little contrast ({contrast:.0f} grey levels)")
@@ -281,7 +304,7 @@ def _outline(image: np.ndarray, det: Detection, o: SizeOptions) -> _Outline | Si
     centre = box.mean(axis=0)
     # pass 1 searches along the rectangle's sides (the silhouette of a box with a visible wall
     # is a hexagon, so the rectangle's sides can be a little off), each point on its side's normal
-    bases, normals = [], []
+    bases, normals, side = [], [], []
     for k in range(4):
         a, b = box[k], box[(k + 1) % 4]
         length = float(np.linalg.norm(b - a))
@@ -294,7 +317,8 @@ def _outline(image: np.ndarray, det: Detection, o: SizeOptions) -> _Outline | Si
         ts = np.arange(o.corner_skip * length, (1 - o.corner_skip) * length, 1.0)
         bases.append(a + ts[:, None] * tvec)
         normals.append(nvec)
-    return _Outline(rx0, ry0, roi, contrast, centre, bases, normals)
+        side.append(np.full(len(ts), k))
+    return _Outline(rx0, ry0, roi, contrast, centre, np.vstack(bases), np.concatenate(side), np.array(normals))
 
 
 def _fit_outlines(outs: list[_Outline], camera: CameraModel, o: SizeOptions) -> list[SizeDepthResult]:
@@ -309,12 +333,11 @@ def _fit_outlines(outs: list[_Outline], camera: CameraModel, o: SizeOptions) -> 
     off1 = _offsets(o.edge_search_px + 1.0, o)
     prof, base, nrm, grp = [], [], [], []
     for t, ol in enumerate(outs):
-        b = np.vstack(ol.bases)
-        n = np.vstack([np.broadcast_to(nv, (len(bs), 2)) for bs, nv in zip(ol.bases, ol.normals, strict=True)])
-        prof.append(_profiles(ol.roi, b, n, off1))
-        base.append(b)
+        n = ol.normals[ol.side]
+        prof.append(_profiles(ol.roi, ol.bases, n, off1))
+        base.append(ol.bases)
         nrm.append(n)
-        grp.append(np.concatenate([np.full(len(bs), 4 * t + k) for k, bs in enumerate(ol.bases)]))
+        grp.append(4 * t + ol.side)
     g_all = np.concatenate(grp)
     con = np.array([ol.contrast for ol in outs])[g_all // 4]
     pts1, rows1 = _edge_steps(np.vstack(prof), np.vstack(base), np.vstack(nrm), off1, o, con, aggregate=False)
@@ -331,21 +354,26 @@ def _fit_outlines(outs: list[_Outline], camera: CameraModel, o: SizeOptions) -> 
     for t, ol in enumerate(outs):
         if res[t] is not None:
             continue
-        b2, n2l = [], []
-        for k in range(4):
-            g = 4 * t + k
-            if not enough[g]:
-                continue
-            n_line = nl1[g] if nl1[g] @ ol.normals[k] >= 0 else -nl1[g]
-            t_line = np.array([-n_line[1], n_line[0]])
-            b2.append(c1[g] + (ol.bases[k] - c1[g]) @ t_line[:, None] * t_line)  # the same span, on the line
-            n2l.append(np.broadcast_to(n_line, (len(ol.bases[k]), 2)))
-            grp.append(np.full(len(ol.bases[k]), g))
-        if b2:
-            b, n = np.vstack(b2), np.vstack(n2l)
-            prof.append(_profiles(ol.roi, b, n, off2))
-            base.append(b)
-            nrm.append(n)
+        use_row = enough[4 * t + ol.side]
+        if not use_row.any():
+            continue
+        g4 = 4 * t + np.arange(4)
+        n_line = np.where((np.einsum("ij,ij->i", nl1[g4], ol.normals) >= 0)[:, None], nl1[g4], -nl1[g4])
+        t_line = np.column_stack([-n_line[:, 1], n_line[:, 0]])
+        k = ol.side[use_row]
+        c, tl = c1[g4][k], t_line[k]
+        # the same span, on the line: one matrix-vector product per side (BLAS's rounding)
+        along = np.empty(len(k))
+        bk = ol.bases[use_row] - c
+        for sd_k in np.flatnonzero(enough[g4]):
+            sel_k = k == sd_k
+            along[sel_k] = bk[sel_k] @ t_line[sd_k]
+        b = c + along[:, None] * tl
+        n = n_line[k]
+        prof.append(_profiles(ol.roi, b, n, off2))
+        base.append(b)
+        nrm.append(n)
+        grp.append(4 * t + k)
     pts2, g2 = np.zeros((0, 2)), np.zeros(0, np.intp)
     if prof:
         g_all = np.concatenate(grp)
@@ -377,6 +405,7 @@ def _fit_outlines(outs: list[_Outline], camera: CameraModel, o: SizeOptions) -> 
     centres = np.array([outs[t].centre + roi_xy[t] for t in alive])
     und = camera.undistort_pixels(np.vstack([centres, pts2[sel] + roi_xy[g_f // 4]]))
     cu, nu, sdu, cntu = _fit_lines(und[len(alive):], g_f, 4 * nt)
+    solved: list[tuple[int, list[tuple[np.ndarray, float, float, int]], _SideDepth]] = []
     for ci, t in enumerate(alive):
         centre_img = und[ci]
         fits: list[tuple[np.ndarray, float, float, int] | None] = [None] * 4
@@ -384,24 +413,56 @@ def _fit_outlines(outs: list[_Outline], camera: CameraModel, o: SizeOptions) -> 
             g = 4 * t + k
             n = nu[g] if (cu[g] - centre_img) @ nu[g] >= 0 else -nu[g]
             fits[k] = (n, float(n @ cu[g]), float(sdu[g]), int(cntu[g]))
-        res[t] = _depth_from_lines(outs[t], fits, missing[t], [int(n2[4 * t + k]) for k in found[t]], camera, o)
+        lines = [None if f is None else (f[0], f[1]) for f in fits]
+        if missing[t]:
+            # the depth needs both pairs of sides; the sides found still place the top face once
+            # the depth is known from another cue (see :func:`outline_centre`)
+            res[t] = _fail(missing[t][min(missing[t])], roi_xy=(outs[t].rx0, outs[t].ry0), extras={"lines": lines})
+            continue
+        four = [f for f in fits if f is not None]
+        sd = _side_depth(four, camera, o)
+        if isinstance(sd, SizeDepthResult):
+            res[t] = sd
+        else:
+            solved.append((t, four, sd))
+    if solved:  # corners, outlines and centres of every target: one solve, one projection
+        nrm4 = np.array([[f[0] for f in four] for _, four, _ in solved])  # T x 4 x 2
+        off4 = np.array([sd.offsets for _, _, sd in solved])  # T x 4
+        corners_n = np.linalg.solve(np.stack([nrm4, np.roll(nrm4, -1, axis=1)], axis=2),
+                                    np.stack([off4, np.roll(off4, -1, axis=1)], axis=2)[..., None])[..., 0]
+        centres_n = corners_n.mean(axis=1)
+        t8 = np.arange(8) / 8.0
+        edge_pts = (corners_n[:, :, None, :]
+                    + t8[None, None, :, None] * (np.roll(corners_n, -1, axis=1) - corners_n)[:, :, None, :])
+        proj = _project_n(camera, np.concatenate([corners_n, edge_pts.reshape(len(solved), 32, 2),
+                                                  centres_n[:, None]], axis=1).reshape(-1, 2)).reshape(len(solved), 37, 2)
+        for j, (t, four, sd) in enumerate(solved):
+            res[t] = _size_result(outs[t], four, sd, [int(n2[4 * t + k]) for k in found[t]], corners_n[j],
+                                  centres_n[j], proj[j], camera, o)
     return [r for r in res if r is not None]
 
 
-def _depth_from_lines(ol: _Outline, fits_or_none: list[tuple[np.ndarray, float, float, int] | None],
-                      missing: dict[int, str], n_points: list[int], camera: CameraModel,
-                      o: SizeOptions) -> SizeDepthResult:
-    """One target's depth, sigma, corners and top-face mask from its four side lines
-    (``n_points``: the final pass's points on each side found)."""
-    import cv2
+@dataclass
+class _SideDepth:
+    """:func:`_side_depth`: the depth from the four side lines, before the corners."""
 
-    rx0, ry0, roi = ol.rx0, ol.ry0, ol.roi
-    lines = [None if f is None else (f[0], f[1]) for f in fits_or_none]
-    if missing:
-        # the depth needs both pairs of sides; the sides found still place the top face once
-        # the depth is known from another cue (see :func:`outline_centre`)
-        return _fail(missing[min(missing)], roi_xy=(rx0, ry0), extras={"lines": lines})
-    fits = [f for f in fits_or_none if f is not None]
+    ok: bool
+    z: float
+    sigma: float
+    mismatch: float
+    z_l: float
+    z_w: float
+    d_long: float
+    d_short: float
+    long_i: int
+    offsets: list[float]  # the lines' offsets (silhouette mode: moved to the top edge)
+    offsets_sil: list[float]
+
+
+def _side_depth(fits: list[tuple[np.ndarray, float, float, int]], camera: CameraModel,
+                o: SizeOptions) -> _SideDepth | SizeDepthResult:
+    """One target's depth and sigma from its four side lines (normal, offset, residual std,
+    points), or the failed result."""
     f_scale = float(camera.fx)
     floor = o.sigma_floor_px / f_scale
     sigs = [math.sqrt(fits[i][2] ** 2 / fits[i][3] + fits[j][2] ** 2 / fits[j][3] + 2 * floor**2)
@@ -429,28 +490,36 @@ def _depth_from_lines(ol: _Outline, fits_or_none: list[tuple[np.ndarray, float, 
     sz = math.sqrt(1 / (w_l + w_w))
     mismatch = abs(z_l - z_w) / math.hypot(sz_l, sz_w)
     sz = max(sz, abs(z_l - z_w) / 2.0)  # the two sizes must agree; if not, say so in sigma
-    ok = mismatch <= o.max_size_mismatch
-    corners_n = np.array([_intersect_na(fits[k][0], offsets[k], fits[(k + 1) % 4][0], offsets[(k + 1) % 4])
-                          for k in range(4)])
-    centre_n = corners_n.mean(axis=0)
+    return _SideDepth(mismatch <= o.max_size_mismatch, z, sz, mismatch, z_l, z_w, d_long, d_short, long_i,
+                      offsets, offsets_sil)
+
+
+def _size_result(ol: _Outline, fits: list[tuple[np.ndarray, float, float, int]], sd: _SideDepth,
+                 n_points: list[int], corners_n: np.ndarray, centre_n: np.ndarray, proj: np.ndarray,
+                 camera: CameraModel, o: SizeOptions) -> SizeDepthResult:
+    """The result of a target whose four sides gave a depth: ``corners_n`` / ``centre_n`` in
+    normalised coordinates, ``proj`` the corners, the outline (8 points a side: distortion bends
+    it) and the centre projected to distorted pixels (``n_points``: the final pass's points on
+    each side)."""
+    import cv2
+
+    rx0, ry0 = ol.rx0, ol.ry0
     # the long side's direction: along the sides of the pair that is d_short apart
-    nl = fits[1 - long_i][0]
+    nl = fits[1 - sd.long_i][0]
     angle = (math.degrees(math.atan2(-nl[0], nl[1])) + 90.0) % 180.0 - 90.0
-    # one projection for the corners, the outline (8 points a side: distortion bends it) and the centre
-    t8 = np.arange(8) / 8.0
-    edge_pts = (corners_n[:, None, :] + t8[None, :, None] * (np.roll(corners_n, -1, axis=0) - corners_n)[:, None, :])
-    proj = _project_n(camera, np.vstack([corners_n, edge_pts.reshape(-1, 2), centre_n[None]]))
     corners_px, outline, ctr_px = proj[:4], proj[4:-1], proj[-1]
-    top = np.zeros(roi.shape, np.uint8)
+    top = np.zeros(ol.roi.shape, np.uint8)
     cv2.fillPoly(top, [np.round((outline - [rx0, ry0]) * 16).astype(np.int32)], 255, shift=4)
+    f_scale = float(camera.fx)
     return SizeDepthResult(
-        ok, float(z), float(sz), (float(ctr_px[0]), float(ctr_px[1])), corners_px,
-        d_long * f_scale, d_short * f_scale, float(z_l), float(z_w), float(angle), top, (rx0, ry0),
-        "" if ok else f"the two sizes disagree ({z_l:.1f} vs {z_w:.1f} mm)",
-        {"mismatch_sigma": float(mismatch), "points": n_points,
+        sd.ok, float(sd.z), float(sd.sigma), (float(ctr_px[0]), float(ctr_px[1])), corners_px,
+        sd.d_long * f_scale, sd.d_short * f_scale, float(sd.z_l), float(sd.z_w), float(angle), top, (rx0, ry0),
+        "" if sd.ok else f"the two sizes disagree ({sd.z_l:.1f} vs {sd.z_w:.1f} mm)",
+        {"mismatch_sigma": float(sd.mismatch), "points": n_points,
          "centre_norm": (float(centre_n[0]), float(centre_n[1])), "mode": o.mode,
-         "offsets_silhouette": [round(v, 6) for v in offsets_sil], "offsets": [round(v, 6) for v in offsets],
-         "normals": [[round(float(v), 5) for v in f[0]] for f in fits], "lines": lines},
+         "offsets_silhouette": [round(v, 6) for v in sd.offsets_sil], "offsets": [round(v, 6) for v in sd.offsets],
+         "normals": [[round(float(v), 5) for v in f[0]] for f in fits],
+         "lines": [(f[0], f[1]) for f in fits]},
     )
 
 
@@ -510,9 +579,10 @@ def _profiles(roi: np.ndarray, base: np.ndarray, nvec: np.ndarray, offs: np.ndar
     """Grey profiles (one row per point) of ``roi`` sampled at ``base + offs * nvec`` (N x 2 each)."""
     import cv2
 
-    samp = base[:, None, :] + offs[None, :, None] * nvec[:, None, :]
-    return cv2.remap(roi, samp[..., 0].astype(np.float32), samp[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    # x and y apart (one N x M x 2 array and its strided slices cost twice as much)
+    sx = (base[:, 0, None] + offs[None, :] * nvec[:, 0, None]).astype(np.float32)
+    sy = (base[:, 1, None] + offs[None, :] * nvec[:, 1, None]).astype(np.float32)
+    return cv2.remap(roi, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
 
 
 def _edge_steps(prof: np.ndarray, base: np.ndarray, nv: np.ndarray, offs: np.ndarray, o: SizeOptions,
@@ -541,11 +611,16 @@ def _edge_steps(prof: np.ndarray, base: np.ndarray, nv: np.ndarray, offs: np.nda
         grp = np.zeros(len(der), np.intp) if groups is None else groups
         starts = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
         means = np.add.reduceat(der, starts, axis=0) / np.diff(np.r_[starts, len(der)])[:, None]
-        lo_g = np.full(len(starts), -1)
-        for gi, mean in enumerate(means):
-            mins = _strong_minima(np.convolve(mean, [0.25, 0.5, 0.25], mode="same"), float(strength[starts[gi]]))
-            if mins:
-                lo_g[gi] = max(1, (mins[0] if o.mode == "top_edge" else mins[-1]) - win)
+        # each side's mean smoothed by [1/4, 1/2, 1/4] (np.convolve's "same", the same sums in
+        # the same order), then its strong local minima: the first (or last) sets the window
+        pad = np.zeros((len(means), ncol + 2))
+        pad[:, 1:-1] = means
+        smooth = pad[:, :-2] * 0.25 + pad[:, 1:-1] * 0.5 + pad[:, 2:] * 0.25
+        mid = smooth[:, 1:-1]
+        strong = (mid < -strength[starts][:, None]) & (mid <= smooth[:, :-2]) & (mid < smooth[:, 2:])
+        at = 1 + (np.argmax(strong, axis=1) if o.mode == "top_edge"
+                  else ncol - 3 - np.argmax(strong[:, ::-1], axis=1))
+        lo_g = np.where(strong.any(axis=1), np.maximum(1, at - win), -1)
         if (lo_g < 0).all():
             return none
         seg_of = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(der)]))
@@ -581,7 +656,3 @@ def _edge_steps(prof: np.ndarray, base: np.ndarray, nv: np.ndarray, offs: np.nda
 def _project_n(camera: CameraModel, pts_n: np.ndarray) -> np.ndarray:
     """Normalised coordinates (N x 2) to distorted pixels."""
     return camera.project(np.column_stack([pts_n, np.ones(len(pts_n))]))
-
-
-def _intersect_na(n1: np.ndarray, a1: float, n2: np.ndarray, a2: float) -> np.ndarray:
-    return np.linalg.solve(np.vstack([n1, n2]), np.array([a1, a2]))

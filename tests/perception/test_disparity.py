@@ -153,3 +153,20 @@ def test_a_coarse_match_done_earlier_gives_the_same_result():
         b = match_object(pair, _det(va, i), weight_mask=w)
         assert a.ok and a == b
         assert c.coarse_px == pytest.approx(a.disparity_px, abs=0.5)  # the coarse peak, then LK
+
+
+def test_the_lk_start_done_with_the_coarse_match_gives_the_same_result():
+    """The template's gradients and the first warp, computed in the coarse stage (on the layer
+    stage's worker), give bit-for-bit the LK result of computing them in the LK itself."""
+    import dataclasses
+
+    objs = [SynthObject(-90.0, -40.0, 2, 20.0), SynthObject(40.0, 50.0, 4, -35.0)]
+    pair, va, _ = synthetic_pair(objs, camera=DISTORTED, displacement_mm=(30.0, 2.0, -1.5), seed=5)
+    for i in range(len(objs)):
+        w = va.top_masks[i].astype(np.uint8) * 255
+        c = coarse_match(pair, _det(va, i))
+        assert c.grad is not None and c.warp is not None and c.centroid_ray is not None
+        bare = dataclasses.replace(c, grad=None, warp=None, centroid_ray=None)
+        a = match_object(pair, _det(va, i), weight_mask=w, coarse=c)
+        b = match_object(pair, _det(va, i), weight_mask=w, coarse=bare)
+        assert a.ok and a == b

@@ -101,3 +101,33 @@ def test_outline_centre_bounds_its_error_by_the_known_size():
     r.extras["lines"] = lines
     c, err, why = outline_centre(r, z, C920_640)
     assert c is None and "opposite" in why
+
+
+def test_several_targets_in_one_call_give_each_one_s_result():
+    from perception.size_depth import size_depths
+
+    pair, va, _ = synthetic_pair(OBJS, camera=DISTORTED, seed=4)
+    dets = [detection_from_mask(m, "junction_box_cover", 1.0) for m in va.masks]
+    together = size_depths(pair.image_a, dets, DISTORTED)
+    for d, r in zip(dets, together, strict=True):
+        alone = size_depth(pair.image_a, d, DISTORTED)
+        assert r.ok and alone.ok
+        assert (r.depth_mm, r.sigma_mm, r.center_px) == (alone.depth_mm, alone.sigma_mm, alone.center_px)
+        assert np.array_equal(r.top_mask, alone.top_mask) and np.array_equal(r.corners_px, alone.corners_px)
+
+
+def test_the_order_statistics_and_group_medians_are_numpy_s():
+    from perception.size_depth import _group_median, _median, _order_stat_u8
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 10, 11, 1000, 1001):
+        v = rng.integers(0, 256, n).astype(np.uint8)
+        k90 = int(0.9 * (n - 1))
+        assert _order_stat_u8(v, 0.9) == float(np.partition(v.astype(np.float32), k90)[k90])
+        assert _order_stat_u8(v, 0.5, median=True) == _median(v.astype(np.float32)) == float(np.median(v))
+    group = np.sort(rng.integers(0, 7, 500))
+    vals = rng.normal(size=500).round(2)  # ties too
+    med = _group_median(vals, group, 9)
+    for g in range(9):
+        want = np.median(vals[group == g]) if (group == g).any() else np.nan
+        assert med[g] == want or (np.isnan(med[g]) and np.isnan(want))
