@@ -128,9 +128,13 @@ def _footprint(target: Target, camera: CameraModel, t_base_cam: np.ndarray, z: f
     return (o + s[:, None] * d)[:, :2]
 
 
+_RECT_SIGNS_U = np.array([-1.0, 1.0, 1.0, -1.0])[:, None]
+_RECT_SIGNS_V = np.array([-1.0, -1.0, 1.0, 1.0])[:, None]
+
+
 def _rect(centre: np.ndarray, u: np.ndarray, v: np.ndarray, half_u: float, half_v: float) -> np.ndarray:
-    return np.array([centre + su * half_u * u + sv * half_v * v
-                     for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    """The rectangle's four corners, ``centre +- half_u u +- half_v v``, in order round it."""
+    return centre + (_RECT_SIGNS_U * half_u) * u + (_RECT_SIGNS_V * half_v) * v
 
 
 @dataclass(frozen=True)
