@@ -301,7 +301,7 @@ def coarse_match(pair: StereoPair, det: Detection, options: MatchOptions | None 
     # shift s such that B_rect(x + s) = A_rect(x): s = (strip offset + peak) - template offset
     shift = np.array([sx0 + px + fx - tx0, sy0 + py + fy - ty0], dtype=float)
     second = _second_peak(score, px, py, exclude=3)
-    gy, gx = (np.asarray(g) for g in np.gradient(templ.astype(np.float64)))
+    gx, gy = _gradient(templ.astype(np.float64))
     mxw, myw = rect.grid_maps(cam, tx0 + shift[0], ty0 + shift[1], tw, th, view="b")
     return CoarseMatch(templ, mxa, mya, tx0, ty0, shift, float(peak), float(second),
                        float(-(sx0 + px + fx - tx0)), d_min, d_max, (gx, gy),
@@ -365,6 +365,17 @@ def match_object(pair: StereoPair, det: Detection, options: MatchOptions | None 
                    c.centroid_ray)
 
 
+def _gradient(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(d/dx, d/dy) of a 2-D array (at least 2 x 2), the values of ``np.gradient`` (central
+    differences inside, one-sided at the edges) without its generic per-axis bookkeeping."""
+    gx, gy = np.empty_like(f), np.empty_like(f)
+    gx[:, 1:-1] = (f[:, 2:] - f[:, :-2]) / 2.0
+    gx[:, 0], gx[:, -1] = f[:, 1] - f[:, 0], f[:, -1] - f[:, -2]
+    gy[1:-1] = (f[2:] - f[:-2]) / 2.0
+    gy[0], gy[-1] = f[1] - f[0], f[-1] - f[-2]
+    return gx, gy
+
+
 def _parabola(lo: float | None, mid: float, hi: float | None) -> float:
     """Sub-sample offset of an extremum from three samples (0 at a border)."""
     if lo is None or hi is None:
@@ -390,7 +401,7 @@ def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, c: CoarseM
     """
     templ, tx0, ty0, s0 = c.templ, c.tx0, c.ty0, c.shift
     th, tw = templ.shape
-    gx, gy = c.grad if c.grad is not None else np.gradient(templ.astype(np.float64))[::-1]
+    gx, gy = c.grad if c.grad is not None else _gradient(templ.astype(np.float64))
     w = weights.astype(np.float64)
     sw = w.sum()
     # zero-mean (weighted) template gradients: the mean is removed from both sides each step

@@ -170,3 +170,13 @@ def test_the_lk_start_done_with_the_coarse_match_gives_the_same_result():
         a = match_object(pair, _det(va, i), weight_mask=w, coarse=c)
         b = match_object(pair, _det(va, i), weight_mask=w, coarse=bare)
         assert a.ok and a == b
+
+
+def test_the_template_gradient_is_numpy_s():
+    from perception.disparity import _gradient
+
+    rng = np.random.default_rng(4)
+    for shape in ((2, 2), (3, 7), (105, 139)):
+        f = rng.uniform(0, 255, shape)
+        gy, gx = np.gradient(f)
+        assert all(np.array_equal(a, b) for a, b in zip(_gradient(f), (gx, gy), strict=True))
