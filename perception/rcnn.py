@@ -117,6 +117,10 @@ class Proposal:
 
     def bbox(self) -> tuple[int, int, int, int]:
         """x0, y0, x1, y1 (exclusive)."""
+        return self._box
+
+    @functools.cached_property
+    def _box(self) -> tuple[int, int, int, int]:  # once: every pairwise overlap test asks for it
         return (self.x0, self.y0, self.x0 + self.roi.shape[1], self.y0 + self.roi.shape[0])
 
     @functools.cached_property
@@ -147,8 +151,9 @@ def propose(image: np.ndarray, options: RcnnOptions | None = None) -> list[Propo
 
     o = options or RcnnOptions()
     shape = image.shape[:2]
-    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-    v = cv2.GaussianBlur(hsv[:, :, 2], (5, 5), 0)
+    # HSV's value channel, max(B, G, R), without the hue and saturation (a third of the cost)
+    b, g, r = cv2.split(image)
+    v = cv2.GaussianBlur(cv2.max(cv2.max(b, g), r), (5, 5), 0)
     if o.value_threshold is None:
         thr, fg = cv2.threshold(v, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         if thr < 40:  # an almost uniform image: Otsu splits noise
