@@ -40,9 +40,6 @@ class GridIndex:
         counts = np.bincount(cid, minlength=int(np.prod(self.dims)))
         self.start = np.concatenate([[0], np.cumsum(counts)])
         self._cubes: dict[int, np.ndarray] = {}
-        # per cell queried: the points of its 3 x 3 x 3 neighbourhood, in the order the general
-        # search visits them (the same distances, the same first minimum); most queries end there
-        self._near: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def _cid(self, ijk: np.ndarray) -> np.ndarray:
         return (ijk[..., 0] * self.dims[1] + ijk[..., 1]) * self.dims[2] + ijk[..., 2]
@@ -55,56 +52,32 @@ class GridIndex:
             self._cubes[r] = np.stack([gi.ravel(), gj.ravel(), gk.ravel()], axis=1)
         return self._cubes[r]
 
-    def _candidates(self, c: np.ndarray, r: int) -> np.ndarray:
-        """Indices of the points in the cube of cells of radius ``r`` around cell ``c`` (clipped
-        to the grid), cells in id order."""
-        ijk = c + self._cube(r)
-        ijk = ijk[((ijk >= 0) & (ijk < self.dims)).all(axis=1)]
-        if not len(ijk):
-            return np.zeros(0, np.int64)
-        cids = self._cid(ijk)
-        s, e = self.start[cids], self.start[cids + 1]
-        n = e - s
-        return self.order[np.repeat(s - np.cumsum(n) + n, n) + np.arange(int(n.sum()))]
-
     def query(self, q: Sequence[float]) -> tuple[int, float]:
         """Index and distance of the nearest point to ``q``."""
         qv = np.asarray(q, dtype=np.float64).reshape(3)
         c = np.floor((qv - self.lo) / self.cell).astype(np.int64)
-        if ((c >= 0) & (c < self.dims)).all():  # inside the grid: first its cached neighbourhood
-            key = int(self._cid(c))
-            near = self._near.get(key)
-            if near is None:
-                if len(self._near) >= 4096:  # bounded (a few MB): the cells a run queries are few
-                    self._near.clear()
-                idx = self._candidates(c, 1)
-                near = self._near[key] = (idx, self.points[idx])
-            idx, pts = near
-            if len(idx):
-                d2 = np.sum((pts - qv) ** 2, axis=1)
-                j = int(np.argmin(d2))
-                best = math.sqrt(float(d2[j]))
-                inner = (np.minimum(qv - (self.lo + (c - 1) * self.cell), (self.lo + (c + 2) * self.cell) - qv)).min()
-                if best <= inner:
-                    return int(idx[j]), best
-            return self._query_widening(qv, c, 2)  # radius 1 seen: on from 2, as the search would
-        return self._query_widening(qv, c)
-
-    def _query_widening(self, qv: np.ndarray, c: np.ndarray, r: int = 1) -> tuple[int, float]:
-        """:meth:`query` by cubes of cells of radius ``r``, 2 ``r``, ... until the answer is exact."""
         # distance from q to the grid's bounding box: the search must reach at least that far
+        r = 1
         max_r = int(self.dims.max()) + int(np.max(np.abs(c))) + 2
         while True:
-            idx = self._candidates(c, r)
-            if len(idx):
-                d2 = np.sum((self.points[idx] - qv) ** 2, axis=1)
-                j = int(np.argmin(d2))
-                best = math.sqrt(float(d2[j]))
-                # exact once the best lies within the cube's inscribed distance from q
-                inner = (np.minimum(qv - (self.lo + (c - r) * self.cell),
-                                    (self.lo + (c + r + 1) * self.cell) - qv)).min()
-                if best <= inner or r >= max_r:
-                    return int(idx[j]), best
+            # the cube of cells around c, clipped to the grid (the cells inside, in id order)
+            ijk = c + self._cube(r)
+            ijk = ijk[((ijk >= 0) & (ijk < self.dims)).all(axis=1)]
+            if len(ijk):
+                cids = self._cid(ijk)
+                s, e = self.start[cids], self.start[cids + 1]
+                n = e - s
+                total = int(n.sum())
+                if total > 0:
+                    idx = self.order[np.repeat(s - np.cumsum(n) + n, n) + np.arange(total)]
+                    d2 = np.sum((self.points[idx] - qv) ** 2, axis=1)
+                    j = int(np.argmin(d2))
+                    best = math.sqrt(float(d2[j]))
+                    # exact once the best lies within the cube's inscribed distance from q
+                    inner = (np.minimum(qv - (self.lo + (c - r) * self.cell),
+                                        (self.lo + (c + r + 1) * self.cell) - qv)).min()
+                    if best <= inner or r >= max_r:
+                        return int(idx[j]), best
             r *= 2
 
     def query_linear(self, q: Sequence[float]) -> tuple[int, float]:

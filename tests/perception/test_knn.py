@@ -48,18 +48,3 @@ def test_a_point_on_a_layer_finds_that_layer(layer):
 def test_a_point_far_from_the_table_is_not_a_match():
     table = XyzTable(C920_640, LAYERS, KnnOptions(max_distance_mm=5.0))
     assert not table.query(320.0, 240.0, 200.0).ok
-
-
-def test_the_cached_neighbourhood_answers_as_the_widening_search():
-    """The first-cell fast path (its neighbourhood cached) gives the widening search's answer,
-    bit for bit, ties included (points on a lattice are equidistant from many queries), and the
-    second query of a cell (from the cache) the same as the first."""
-    rng = np.random.default_rng(2)
-    lattice = np.stack(np.meshgrid(*(np.arange(0.0, 60.0, 5.0),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    idx = GridIndex(lattice, cell_mm=8.0)
-    queries = np.vstack([rng.uniform(-10, 70, (400, 3)), lattice[:50] + 2.5, lattice[:50]])
-    for q in queries:
-        c = np.floor((q - idx.lo) / idx.cell).astype(np.int64)
-        want = idx._query_widening(q, c)
-        assert idx.query(q) == want
-        assert idx.query(q) == want  # now from the cache
