@@ -259,9 +259,9 @@ class CoarseMatch:
     d_max: float
     # what the LK refinement needs that depends on no weights, computed here (on the worker, in
     # the layer stage): the template's gradients and the first warp of image B, at ``shift``
-    grad: tuple[np.ndarray, np.ndarray] | None = None  # (d/dx, d/dy), float64
-    warp: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (map x, map y, B warped, float64)
-    centroid_ray: np.ndarray | None = None  # the detection's centroid, undistorted (normalised x, y)
+    grad: tuple[np.ndarray, np.ndarray]  # (d/dx, d/dy), float64
+    warp: tuple[np.ndarray, np.ndarray, np.ndarray]  # (map x, map y, B warped at shift, float64)
+    centroid_ray: np.ndarray  # the detection's centroid, undistorted (normalised x, y)
 
 
 def coarse_match(pair: StereoPair, det: Detection, options: MatchOptions | None = None, *,
@@ -401,7 +401,7 @@ def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, c: CoarseM
     """
     templ, tx0, ty0, s0 = c.templ, c.tx0, c.ty0, c.shift
     th, tw = templ.shape
-    gx, gy = c.grad if c.grad is not None else _gradient(templ.astype(np.float64))
+    gx, gy = c.grad
     w = weights.astype(np.float64)
     sw = w.sum()
     # zero-mean (weighted) template gradients: the mean is removed from both sides each step
@@ -430,7 +430,7 @@ def _lk_refine(gb: np.ndarray, cam: CameraModel, rect: Rectification, c: CoarseM
     converged = False
     mx = my = bw = np.zeros(0)
     for iters in range(1, o.lk_iterations + 1):  # noqa: B007 - the count is reported
-        if iters == 1 and c.warp is not None:  # at s0: done with the coarse match
+        if iters == 1:  # at s0: done with the coarse match
             mx, my, bw = c.warp
         else:
             mx, my = rect.grid_maps(cam, tx0 + s[0], ty0 + s[1], tw, th, view="b")

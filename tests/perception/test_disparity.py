@@ -1,5 +1,6 @@
 """Disparity: rectification geometry, the paper's block matching, the production matcher."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -155,21 +156,26 @@ def test_a_coarse_match_done_earlier_gives_the_same_result():
         assert c.coarse_px == pytest.approx(a.disparity_px, abs=0.5)  # the coarse peak, then LK
 
 
-def test_the_lk_start_done_with_the_coarse_match_gives_the_same_result():
-    """The template's gradients and the first warp, computed in the coarse stage (on the layer
-    stage's worker), give bit-for-bit the LK result of computing them in the LK itself."""
-    import dataclasses
+def test_the_lk_start_done_with_the_coarse_match_is_what_the_lk_would_compute():
+    """The coarse stage (on the layer stage's worker) hands the LK its start: the template's
+    gradients, the first warp of image B at the coarse shift, the centroid's ray; each is
+    bit-for-bit what the LK and the triangulation computed themselves before."""
+    from perception.disparity import _remap
 
     objs = [SynthObject(-90.0, -40.0, 2, 20.0), SynthObject(40.0, 50.0, 4, -35.0)]
     pair, va, _ = synthetic_pair(objs, camera=DISTORTED, displacement_mm=(30.0, 2.0, -1.5), seed=5)
+    rect = rectification(pair.camera, pair.displacement_cam_mm, pair.rotation_ab)
+    gb = cv2.cvtColor(pair.image_b, cv2.COLOR_BGR2GRAY).astype(np.float32)
     for i in range(len(objs)):
-        w = va.top_masks[i].astype(np.uint8) * 255
-        c = coarse_match(pair, _det(va, i))
-        assert c.grad is not None and c.warp is not None and c.centroid_ray is not None
-        bare = dataclasses.replace(c, grad=None, warp=None, centroid_ray=None)
-        a = match_object(pair, _det(va, i), weight_mask=w, coarse=c)
-        b = match_object(pair, _det(va, i), weight_mask=w, coarse=bare)
-        assert a.ok and a == b
+        d = _det(va, i)
+        c = coarse_match(pair, d)
+        gy, gx = np.gradient(c.templ.astype(np.float64))
+        assert np.array_equal(c.grad[0], gx) and np.array_equal(c.grad[1], gy)
+        th, tw = c.templ.shape
+        mx, my = rect.grid_maps(pair.camera, c.tx0 + c.shift[0], c.ty0 + c.shift[1], tw, th, view="b")
+        assert np.array_equal(c.warp[0], mx) and np.array_equal(c.warp[1], my)
+        assert np.array_equal(c.warp[2], _remap(gb, mx, my).astype(np.float64))
+        assert np.array_equal(c.centroid_ray, pair.camera.undistort_pixels(np.array([d.centroid_px]))[0])
 
 
 def test_the_template_gradient_is_numpy_s():
