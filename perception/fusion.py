@@ -190,13 +190,14 @@ class FusedLayerEstimator:
         # target run meanwhile in one batched call (they also give the matcher its top faces);
         # on a blurred pair they are thrown away, as if never run
         job = worker().submit(self._on_worker, pair, detections, targets, prep) if targets else None
+        fis_cues = self._fis(pair, targets, {}) if o.fis_check != "off" else {}  # Python: here, not there
         fitted: list[SizeDepthResult] = []
         fit_error: Exception | None = None
         try:
             fitted = size_depths(pair.image_a, targets, cam, o.size) if targets else []
         except Exception as e:  # noqa: BLE001 - raised below only if the pair is sharp
             fit_error = e
-        verdict, coarse, fis_cues = job.result() if job is not None else (self._verdict(detections, prep), {}, {})
+        verdict, coarse = job.result() if job is not None else (self._verdict(detections, prep), {})
         sharp = verdict is None or not verdict.blurred
         if sharp and fit_error is not None:
             raise fit_error
@@ -302,16 +303,15 @@ class FusedLayerEstimator:
         return BlurCheck(self.opt.blur).check(list(prep.grays), detections, prepared=prep.blur)
 
     def _on_worker(self, pair: StereoPair, detections: list[Detection], targets: list[Detection],
-                   prep: _Prepared) -> tuple[BlurVerdict | None, dict[int, CoarseMatch], dict[int, Any]]:
-        """On the worker thread: the FIS check, the blur verdict, then, if sharp, every target's
+                   prep: _Prepared) -> tuple[BlurVerdict | None, dict[int, CoarseMatch]]:
+        """On the worker thread: the blur verdict, then, if sharp, every target's
         :func:`perception.disparity.coarse_match`."""
-        fis_cues = self._fis(pair, targets, {}) if self.opt.fis_check != "off" else {}
         with opencv_single_threaded():
             verdict = self._verdict(detections, prep)
             if (verdict is not None and verdict.blurred) or "disparity" not in self.opt.cues:
-                return verdict, {}, fis_cues
+                return verdict, {}
             return verdict, {id(d): coarse_match(pair, d, self.opt.match, rect=prep.rect, grays=prep.grays)
-                             for d in targets}, fis_cues
+                             for d in targets}
 
     def _centre(self, det: Detection, sz: SizeDepthResult, z: float, cam: Any) -> tuple[tuple[float, float], str]:
         """Where the fingers go (distorted pixels), or the region's centroid and why not.
