@@ -11,7 +11,7 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
-# the same for the heap: image-sized buffers stay in the process (daemon/malloc.py)
-from daemon.malloc import tune_malloc as _tune_malloc  # noqa: E402
+# the same for the heap: image-sized buffers stay in the process (perception/malloc.py)
+from perception.malloc import tune_malloc as _tune_malloc  # noqa: E402
 
 _tune_malloc()

@@ -205,6 +205,9 @@ def run_cell(cfg: Config, *, seed: int, log_dir: Path | None, max_cycles: int = 
             devices.camera = RecordingCamera(devices.camera, recorder.message, clock, "camera")
         detector = build_plugin(cfg.perception.detector.kind, cfg.perception.detector.options, DETECTORS)
         layer_est = build_plugin(cfg.perception.layers.kind, cfg.perception.layers.options, LAYER_ESTIMATORS)
+        warm_up = getattr(layer_est, "warm_up", None)
+        if warm_up is not None:  # its helper process boots while the devices connect and home
+            warm_up()
         ctx = CellContext(config=cfg, robot=devices.robot, gripper=devices.gripper, camera=devices.camera,
                           detector=detector, layers=layer_est, calib=make_calib(cfg), clock=clock,
                           cancel=cancel, log=log, max_cycles=max_cycles)

@@ -309,8 +309,16 @@ def run_bench(cases: Sequence[BenchCase], chains: Sequence[Chain], *, repeats: i
     cue_err: dict[str, list[float]] = {}
     # warm-up, one untimed pass over every pair: weights, tables, caches and the heap's first
     # growth to its working size are start-up costs, not a frame's (the service runs for days)
+    from perception.helper import helper
+
     for c2 in chains:
+        warm_up = getattr(c2.estimator, "warm_up", None)
+        if warm_up is not None:  # the helper process: the daemon starts it before the first pair
+            warm_up(wait=True)
         for warm in cases:
+            prep0 = getattr(c2.estimator, "prepare", None)
+            if prep0 is not None:
+                prep0(warm.pair)
             d0 = (c2.detector.detect(warm.pair.image_a) if c2.detector is not None else
                   [_truth_detection(m, k) for m, k in zip(warm.masks, warm.classes, strict=True)])
             c2.estimator.estimate(warm.pair, d0, None)
@@ -318,7 +326,7 @@ def run_bench(cases: Sequence[BenchCase], chains: Sequence[Chain], *, repeats: i
         for case in cases:
             pair = case.pair
             for c in chains:
-                c0 = time.process_time()
+                c0 = time.process_time() + helper().cpu_s()  # the helper's CPU time counts too
                 t0 = time.perf_counter()
                 prepare = getattr(c.estimator, "prepare", None)
                 if prepare is not None:  # the images-only work, beside the detector (as the daemon does)
@@ -335,7 +343,7 @@ def run_bench(cases: Sequence[BenchCase], chains: Sequence[Chain], *, repeats: i
 
                     plan_pinches(targets, camera=pair.camera, t_base_cam=case.t_base_cam, params=c.plan_params)
                 t3 = time.perf_counter()
-                c3 = time.process_time()
+                c3 = time.process_time() + helper().cpu_s()
                 for k, v in (("detect", t1 - t0), ("layer", t2 - t1), ("plan", t3 - t2), ("total", t3 - t0),
                              ("total_cpu", c3 - c0)):
                     times[c.name][k].append(v)

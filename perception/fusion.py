@@ -20,8 +20,8 @@ controller re-captures, then skips), never a guess.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -41,10 +41,10 @@ from perception.disparity import (
     rectification,
 )
 from perception.fis import FisOptions, SugenoFis
+from perception.helper import Slot, helper
 from perception.knn import KnnOptions, XyzTable
 from perception.size_depth import SizeDepthResult, SizeOptions, outline_centre, size_depths
 from perception.types import Detection, StereoPair, Target
-from perception.worker import worker
 
 Cue = Literal["size", "disparity"]
 
@@ -74,6 +74,11 @@ class FusedOptions(BaseModel):
     knn: KnnOptions = Field(default_factory=KnnOptions)
     fis: FisOptions = Field(default_factory=FisOptions)
     blur: BlurOptions = Field(default_factory=BlurOptions)
+    offload: Literal["process", "inline"] = Field(
+        "process", description="the images-only side work in a helper process (perception/helper.py) or inline; "
+        "the results are the same")
+    offload_timeout_s: float = Field(1.0, gt=0.0, le=60.0, description="a helper reply later than this: the "
+                                     "work runs inline and the helper is restarted")
 
 
 def top_face_weights(det_region: np.ndarray, top_mask: np.ndarray, *, grow_px: int = 2) -> np.ndarray:
@@ -109,11 +114,45 @@ def snap_to_layer(surface_mm: float, sigma_mm: float, layer_depths_mm: list[floa
 
 @dataclass
 class _Prepared:
-    """What the layer stage needs of the two images alone (:meth:`FusedLayerEstimator.prepare`)."""
+    """What the layer stage needs of the two images alone (:func:`prepare_images`)."""
 
     grays: tuple[np.ndarray, np.ndarray]  # float32, for the blur check and the matcher
-    blur: PreparedImages | None
+    blur: PreparedImages | None  # None also when the helper keeps it (:func:`_for_caller`)
     rect: Rectification | None  # of the pair's motion, for the matcher
+
+
+def prepare_images(pair: StereoPair, opt: FusedOptions) -> _Prepared:
+    """The layer stage's work that needs only the two images: their grey copies, the blur
+    check's whole-image filters, the rectification (in the helper while the detector runs)."""
+    rect = rectification(pair.camera, pair.displacement_cam_mm, pair.rotation_ab) if "disparity" in opt.cues else None
+    with opencv_single_threaded():
+        grays = (_gray(pair.image_a), _gray(pair.image_b))
+        blur = BlurCheck(opt.blur).prepare(list(grays)) if opt.blur_check else None
+    return _Prepared(grays, blur, rect)
+
+
+def _for_caller(prep: _Prepared) -> _Prepared:
+    """What the caller needs back of the helper's :func:`prepare_images` (the blur check's
+    filters stay there, for :func:`side_work`)."""
+    return _Prepared(prep.grays, None, prep.rect)
+
+
+def blur_verdict(detections: list[Detection], prep: _Prepared, opt: FusedOptions) -> BlurVerdict | None:
+    """The blur check of the pair (None when it is off)."""
+    if not opt.blur_check:
+        return None
+    return BlurCheck(opt.blur).check(list(prep.grays), detections, prepared=prep.blur)
+
+
+def side_work(pair: StereoPair, detections: list[Detection], targets: list[Detection], prep: _Prepared,
+              opt: FusedOptions) -> tuple[BlurVerdict | None, list[CoarseMatch]]:
+    """The blur verdict, then, if sharp, every target's :func:`perception.disparity.coarse_match`
+    (in the helper while the size fits run). Uses the prepared grey images, not the pair's."""
+    with opencv_single_threaded():
+        verdict = blur_verdict(detections, prep, opt)
+        if (verdict is not None and verdict.blurred) or "disparity" not in opt.cues:
+            return verdict, []
+        return verdict, [coarse_match(pair, d, opt.match, rect=prep.rect, grays=prep.grays) for d in targets]
 
 
 def _pair_key(pair: StereoPair) -> tuple[Any, ...]:
@@ -128,6 +167,11 @@ def _same_key(a: tuple[Any, ...], b: tuple[Any, ...]) -> bool:
     return a[0] is b[0] and a[1] is b[1] and a[2:] == b[2:]
 
 
+def _without_images(pair: StereoPair) -> StereoPair:
+    """The pair for :func:`side_work` in the helper, which has the prepared grey images."""
+    return dataclasses.replace(pair, image_a=None, image_b=None)  # type: ignore[arg-type] # a use fails loudly
+
+
 class FusedLayerEstimator:
     """Known size + disparity, fused and checked (see the module docstring)."""
 
@@ -136,7 +180,7 @@ class FusedLayerEstimator:
     def __init__(self, options: FusedOptions | dict[str, Any] | None = None) -> None:
         self.opt = options if isinstance(options, FusedOptions) else FusedOptions.model_validate(options or {})
         self._tables: dict[Any, XyzTable] = {}
-        self._pending: tuple[tuple[Any, ...], Future[_Prepared]] | None = None
+        self._pending: tuple[tuple[Any, ...], Any] | None = None
 
     def _table(self, pair: StereoPair) -> XyzTable:
         key = (pair.camera, tuple(pair.layer_depths_mm), self.opt.height_mm)
@@ -146,37 +190,50 @@ class FusedLayerEstimator:
         return self._tables[key]
 
     def prepare(self, pair: StereoPair) -> None:
-        """Start the work that needs only the two images (their grey copies, the blur check's
-        whole-image filters: about 3 ms of OpenCV per pair, which releases the GIL) on a worker
-        thread, so that it runs on the other core while the detector runs; :meth:`estimate` of
-        the same images takes it over (and without a ``prepare`` does it itself: the results
-        are the same). One pair is pending at a time; an error surfaces in :meth:`estimate`."""
-        self._pending = (_pair_key(pair), worker().submit(self._prepare_now, pair))
+        """Start the work that needs only the two images (:func:`prepare_images`: about 2.5 ms
+        of OpenCV per pair) in the helper process, so that it runs on the other core while the
+        detector runs; :meth:`estimate` of the same images takes it over (and without a
+        ``prepare``, or with the helper unavailable, does it itself: the results are the same).
+        One pair is pending at a time; an error surfaces in :meth:`estimate`."""
+        if self.opt.offload == "process":
+            call = helper().call(prepare_images, pair, self.opt, keep="prep", reply=_for_caller,
+                                 fallback=lambda: prepare_images(pair, self.opt), timeout_s=self.opt.offload_timeout_s)
+        else:
+            call = None
+        self._pending = (_pair_key(pair), call)
 
-    def _prepare_now(self, pair: StereoPair) -> _Prepared:
-        rect = (rectification(pair.camera, pair.displacement_cam_mm, pair.rotation_ab)
-                if "disparity" in self.opt.cues else None)
-        with opencv_single_threaded():
-            grays = (_gray(pair.image_a), _gray(pair.image_b))
-            blur = BlurCheck(self.opt.blur).prepare(list(grays)) if self.opt.blur_check else None
-        return _Prepared(grays, blur, rect)
-
-    def _prepared(self, pair: StereoPair) -> _Prepared:
-        """:meth:`prepare`'s result for this pair, or the same work done now."""
+    def _prepared(self, pair: StereoPair) -> tuple[_Prepared, Any]:
+        """:meth:`prepare`'s result for this pair, or the same work done now; and the helper's
+        call that keeps the rest of it (None when the caller has all of it)."""
         p, self._pending = self._pending, None
-        if p is not None and _same_key(p[0], _pair_key(pair)):
-            return p[1].result()
-        return self._prepare_now(pair)
+        if p is not None and p[1] is not None and _same_key(p[0], _pair_key(pair)):
+            prep = p[1].result()
+            return prep, (p[1] if p[1].served else None)
+        return prepare_images(pair, self.opt), None
+
+    def warm_up(self, *, wait: bool = False) -> bool:
+        """Start the helper process now (the daemon at start-up: it is ready by the first pair);
+        ``wait``: until it is ready. True if the helper is (or, not waiting, may soon be) up."""
+        if self.opt.offload != "process":
+            return False
+        if wait:
+            return helper().wait_ready()
+        helper().start()
+        return True
+
+    def helper_events(self) -> list[dict[str, Any]]:
+        """The helper process's lifecycle events since the last call (for the log)."""
+        return helper().drain_events() if self.opt.offload == "process" else []
 
     def estimate(self, pair: StereoPair, detections: list[Detection], calib: Any = None) -> list[Target]:
         """One Target per detection; targets not safely placed are ``ambiguous``.
 
         OpenCV runs on one thread meanwhile (:mod:`perception.cv_threads`: small patches)."""
-        prep = self._prepared(pair)
+        prep, kept = self._prepared(pair)
         with opencv_single_threaded():
-            return self._estimate(pair, detections, prep)
+            return self._estimate(pair, detections, prep, kept)
 
-    def _estimate(self, pair: StereoPair, detections: list[Detection], prep: _Prepared) -> list[Target]:
+    def _estimate(self, pair: StereoPair, detections: list[Detection], prep: _Prepared, kept: Any) -> list[Target]:
         import cv2
 
         o = self.opt
@@ -184,20 +241,23 @@ class FusedLayerEstimator:
         grays = prep.grays
         rect = prep.rect
         targets = [d for d in detections if d.is_target]
-        # on the worker thread: the blur verdict over the detections' boxes, then (sharp) the
-        # matcher's first stage of every target, which needs no top face (OpenCV on small
-        # patches: it releases the GIL that the size fits here hold). The size fits of every
-        # target run meanwhile in one batched call (they also give the matcher its top faces);
-        # on a blurred pair they are thrown away, as if never run
-        job = worker().submit(self._on_worker, pair, detections, targets, prep) if targets else None
-        fis_cues = self._fis(pair, targets, {}) if o.fis_check != "off" else {}  # Python: here, not there
+        # in the helper: the blur verdict over the detections' boxes, then (sharp) the matcher's
+        # first stage of every target, which needs no top face; the size fits of every target run
+        # here meanwhile in one batched call (they also give the matcher its top faces); on a
+        # blurred pair they are thrown away, as if never run
+        if kept is not None:
+            job = helper().call(side_work, _without_images(pair), detections, targets, Slot("prep", kept.seq), o,
+                                fallback=lambda: side_work(pair, detections, targets, self._whole(pair, prep), o),
+                                timeout_s=o.offload_timeout_s)
+        fis_cues = self._fis(pair, targets, {}) if o.fis_check != "off" else {}
         fitted: list[SizeDepthResult] = []
         fit_error: Exception | None = None
         try:
             fitted = size_depths(pair.image_a, targets, cam, o.size) if targets else []
         except Exception as e:  # noqa: BLE001 - raised below only if the pair is sharp
             fit_error = e
-        verdict, coarse = job.result() if job is not None else (self._verdict(detections, prep), {})
+        verdict, matches = job.result() if kept is not None else side_work(pair, detections, targets, prep, o)
+        coarse = dict(zip(map(id, targets), matches, strict=False))
         sharp = verdict is None or not verdict.blurred
         if sharp and fit_error is not None:
             raise fit_error
@@ -296,22 +356,9 @@ class FusedLayerEstimator:
             out.append(Target(det, top, layer, xyz, False, "", cues))  # type: ignore[arg-type]
         return out
 
-    def _verdict(self, detections: list[Detection], prep: _Prepared) -> BlurVerdict | None:
-        """The blur check of the pair (None when it is off)."""
-        if not self.opt.blur_check:
-            return None
-        return BlurCheck(self.opt.blur).check(list(prep.grays), detections, prepared=prep.blur)
-
-    def _on_worker(self, pair: StereoPair, detections: list[Detection], targets: list[Detection],
-                   prep: _Prepared) -> tuple[BlurVerdict | None, dict[int, CoarseMatch]]:
-        """On the worker thread: the blur verdict, then, if sharp, every target's
-        :func:`perception.disparity.coarse_match`."""
-        with opencv_single_threaded():
-            verdict = self._verdict(detections, prep)
-            if (verdict is not None and verdict.blurred) or "disparity" not in self.opt.cues:
-                return verdict, {}
-            return verdict, {id(d): coarse_match(pair, d, self.opt.match, rect=prep.rect, grays=prep.grays)
-                             for d in targets}
+    def _whole(self, pair: StereoPair, prep: _Prepared) -> _Prepared:
+        """``prep`` with what the helper kept (when it failed after :meth:`prepare`: redone here)."""
+        return prepare_images(pair, self.opt) if self.opt.blur_check and prep.blur is None else prep
 
     def _centre(self, det: Detection, sz: SizeDepthResult, z: float, cam: Any) -> tuple[tuple[float, float], str]:
         """Where the fingers go (distorted pixels), or the region's centroid and why not.

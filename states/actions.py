@@ -225,6 +225,10 @@ def layer(ctx: CellContext) -> str:
     """Place every detection in 3-D and decide each target's layer."""
     pair = stereo_pair(ctx)
     targets = ctx.layers.estimate(pair, ctx.cycle.detections, ctx.calib)
+    for ev in getattr(ctx.layers, "helper_events", list)():  # its helper process started / failed
+        if ctx.log is not None:
+            (ctx.log.warning if ev["event"] == "helper_failed" else ctx.log.info)(
+                "perception_" + ev.pop("event"), cycle=ctx.cycle.cycle, **ev)
     for t in targets:
         if t.detection.is_target and not t.ambiguous and not math.isfinite(t.depth_mm):
             t.ambiguous, t.layer, t.reason = True, None, "depth is not a number"

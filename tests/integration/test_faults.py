@@ -116,3 +116,31 @@ def test_reset_returns_the_cell_to_work(tmp_path, monkeypatch, small_tray):
     assert s["faults"] == 1
     # the part held when the fault came stayed gripped; after reset it was placed, like the rest
     assert s["targets_picked"] == s["targets_present"] and s["drops"] == 0
+
+
+def test_the_perception_helper_killed_mid_run_costs_nothing_but_time(tmp_path, small_tray):
+    """The layer stage's helper process dies between Detect and Layer: that cycle's work runs in
+    the daemon, the run goes on without a fault, and the log says what happened."""
+    import os
+    import signal
+
+    from perception.helper import helper
+
+    assert small_tray.perception.layers.kind == "fused"
+    killed: list[int] = []
+
+    def hook(controller):
+        def on_transition(rec):
+            if rec["to"] == "layer" and not killed and helper().wait_ready(60.0):
+                killed.append(helper().pid)
+                os.kill(killed[0], signal.SIGKILL)
+
+        controller.on_transition = on_transition
+
+    res = run_cell(small_tray, seed=11, log_dir=tmp_path, controller_hook=hook)
+    assert killed and res.final_state is State.IDLE
+    s = res.summary
+    assert s["faults"] == 0 and s["drops"] == 0 and s["targets_picked"] == s["targets_present"] > 0
+    msgs = read_messages(res.log_path)
+    failed = [m for t, _, m in msgs if t == "/monopick/log" and m.get("event") == "perception_helper_failed"]
+    assert failed and failed[0]["pid"] == killed[0], [m.get("event") for t, _, m in msgs if t == "/monopick/log"]

@@ -1,4 +1,4 @@
-"""The heap keeps image-sized buffers (daemon/malloc.py): no page faults per frame after the first."""
+"""The heap keeps image-sized buffers (perception/malloc.py): no page faults per frame after the first."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from daemon.malloc import MMAP_THRESHOLD_BYTES, TRIM_THRESHOLD_BYTES, tune_malloc
+from perception.malloc import MMAP_THRESHOLD_BYTES, TRIM_THRESHOLD_BYTES, tune_malloc
 
 ROOT = Path(__file__).resolve().parents[2]
 
