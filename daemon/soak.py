@@ -63,6 +63,8 @@ class Sample:
     malloc_used_mb: float = 0.0  # glibc malloc: bytes in use (numpy arrays, C libraries ...)
     malloc_free_mb: float = 0.0  # glibc malloc: freed but still held by the process
     held: dict[str, int] = field(default_factory=dict)  # entries of the long-lived structures
+    helper_rss_mb: float = 0.0  # the perception helper process (perception/helper.py), if running
+    helper_pid: int = 0
 
 
 @dataclass
@@ -95,10 +97,13 @@ class SoakReport:
         """RSS / fd / thread change from the end of the warm-up to the last sample."""
         after = self.after_warmup()
         if len(after) < 2:
-            return {"rss_mb": 0.0, "fds": 0.0, "threads": 0.0}
+            return {"rss_mb": 0.0, "fds": 0.0, "threads": 0.0, "helper_rss_mb": 0.0}
         a, b = after[0], after[-1]
+        # the helper's growth over the samples of its last process (a restart starts it afresh)
+        h = [s for s in after if s.helper_pid and s.helper_pid == b.helper_pid]
         return {"rss_mb": round(b.rss_mb - a.rss_mb, 2), "fds": float(b.fds - a.fds),
-                "threads": float(b.threads - a.threads)}
+                "threads": float(b.threads - a.threads),
+                "helper_rss_mb": round(h[-1].helper_rss_mb - h[0].helper_rss_mb, 2) if len(h) >= 2 else 0.0}
 
     def slopes_kb_per_cycle(self, parts: int = 4) -> dict[str, Any]:
         """Least-squares RSS slope (KB per cycle) after the warm-up, overall and per interval.
@@ -118,8 +123,8 @@ class SoakReport:
     def ok(self) -> bool:
         """The goal: flat resources, no fault."""
         g = self.growth()
-        return (g["rss_mb"] < RSS_GROWTH_LIMIT_MB and g["fds"] <= 0 and g["threads"] <= 0
-                and not self.faults and self.cycles >= 1)
+        return (g["rss_mb"] < RSS_GROWTH_LIMIT_MB and g["helper_rss_mb"] < RSS_GROWTH_LIMIT_MB
+                and g["fds"] <= 0 and g["threads"] <= 0 and not self.faults and self.cycles >= 1)
 
 
 def _slope_kb(samples: list[Sample]) -> float:
@@ -185,6 +190,23 @@ def read_malloc_mb() -> tuple[float, float]:
     return (m.uordblks + m.hblkhd) / 1e6, m.fordblks / 1e6
 
 
+def read_helper_rss() -> tuple[int, float]:
+    """(pid, RSS in MB) of the perception helper process; (0, 0) when it is not running."""
+    from perception.helper import helper
+
+    pid = helper().pid
+    if pid is None:
+        return 0, 0.0
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return pid, int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0, 0.0
+
+
 def read_proc_self() -> tuple[float, int, int]:
     """(RSS in MB, open fds, OS threads) of this process, from /proc/self."""
     rss_kb, threads = 0, 0
@@ -222,15 +244,16 @@ class _Soaker:
         c = self.controller.ctx.counters
         files = len(getattr(self.controller.ctx.recorder, "files", []))
         used, free = read_malloc_mb()
+        hpid, hrss = read_helper_rss()
         s = Sample(cycle, round(time.monotonic() - self.t0, 1), round(rss, 2), fds, threads,
                    threading.active_count(), c.placed, c.faults, files, round(used, 2), round(free, 2),
-                   self.census())
+                   self.census(), round(hrss, 2), hpid)
         self.samples.append(s)
         self._last_sampled = cycle
         if tracemalloc.is_tracing() and ((not self.snapshots and cycle >= self.warmup) or self._done):
             self.snapshots.append(tracemalloc.take_snapshot())  # the warm-up's end, then the end
         if self.progress:
-            print(f"soak: cycle {cycle:5d}  rss {s.rss_mb:7.1f} MB  malloc {used:6.1f} + {free:5.1f} free"
+            print(f"soak: cycle {cycle:5d}  rss {s.rss_mb:7.1f} MB (helper {hrss:5.1f})  malloc {used:6.1f} + {free:5.1f} free"
                   f"  fds {fds:3d}  threads {threads:3d}"
                   f"  placed {c.placed}  faults {c.faults}  files {files}  wall {s.wall_s:.0f} s",
                   file=sys.stderr, flush=True)
@@ -358,19 +381,20 @@ def format_report(r: SoakReport, *, rows: int = 12) -> str:
              f"{r.picks_held}/{r.picks_attempted}, faults {len(r.faults)}, wall {r.wall_s:.0f} s, "
              f"final state {r.final_state}, MCAP {r.log_bytes / 1e6:.1f} MB, drivers {r.drivers}, "
              f"perception {r.perception}",
-             "", "| cycle | wall s | RSS MB | malloc in use / free MB | fds | threads (OS / Python) | MCAP files |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
+             "", "| cycle | wall s | RSS MB | helper RSS MB | malloc in use / free MB | fds | threads (OS / Python) "
+             "| MCAP files |", "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     step = max(1, len(r.samples) // rows)
     picked = r.samples[::step]
     if r.samples and picked[-1] is not r.samples[-1]:
         picked.append(r.samples[-1])
     for s in picked:
-        lines.append(f"| {s.cycle} | {s.wall_s:.0f} | {s.rss_mb:.1f} | {s.malloc_used_mb:.1f} / {s.malloc_free_mb:.1f} "
+        lines.append(f"| {s.cycle} | {s.wall_s:.0f} | {s.rss_mb:.1f} | {s.helper_rss_mb:.1f} "
+                     f"| {s.malloc_used_mb:.1f} / {s.malloc_free_mb:.1f} "
                      f"| {s.fds} | {s.threads} / {s.py_threads} | {s.mcap_files} |")
     sl = r.slopes_kb_per_cycle()
-    lines += ["", f"after the warm-up ({r.warmup_cycles} cycles): RSS {g['rss_mb']:+.1f} MB, "
-                  f"fds {g['fds']:+.0f}, threads {g['threads']:+.0f} "
-                  f"(goal: RSS < {RSS_GROWTH_LIMIT_MB:.0f} MB, fds and threads flat) -> "
+    lines += ["", f"after the warm-up ({r.warmup_cycles} cycles): RSS {g['rss_mb']:+.1f} MB "
+                  f"(helper process {g['helper_rss_mb']:+.1f} MB), fds {g['fds']:+.0f}, threads {g['threads']:+.0f} "
+                  f"(goal: RSS < {RSS_GROWTH_LIMIT_MB:.0f} MB each, fds and threads flat) -> "
                   f"{'OK' if r.ok() else 'NOT MET'}",
               f"RSS slope after the warm-up: {sl['overall']:+.1f} KB/cycle"
               + ("; per interval: " + ", ".join(f"{i['from']}-{i['to']} {i['kb_per_cycle']:+.1f}"

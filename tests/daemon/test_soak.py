@@ -44,6 +44,17 @@ def test_a_filling_cache_shows_a_falling_slope_and_a_flat_run_passes():
     assert not leaky.ok() and "NOT MET" in format_report(leaky)
 
 
+def test_the_helper_process_growth_counts_and_a_restart_starts_it_afresh():
+    r = _report([210.0] * 30)
+    for i, s in enumerate(r.samples):  # the daemon flat, its helper +0.5 MB a sample
+        s.helper_pid, s.helper_rss_mb = 4242, 60.0 + 0.5 * i
+    assert r.growth()["helper_rss_mb"] == pytest.approx(13.5) and not r.ok()
+    assert "helper process +13.5 MB" in format_report(r)
+    for s in r.samples[20:]:  # restarted at sample 20 (after a failure): its own growth only
+        s.helper_pid, s.helper_rss_mb = 4343, 58.0
+    assert r.growth()["helper_rss_mb"] == 0.0 and r.ok()
+
+
 def _hold(n: int) -> list[bytes]:
     return [bytes(1000) for _ in range(n)]  # the growth site the trace must name
 
@@ -74,6 +85,7 @@ def test_a_short_soak_reports_samples_and_the_rotated_files(tmp_path, capsys):
     assert rep["cycles"] >= 2 and rep["faults"] == [] and rc == (0 if rep["ok"] else 1)
     assert [s["cycle"] for s in rep["samples"]] == list(range(rep["cycles"] + 1))  # every cycle
     assert all(s["fds"] > 0 and s["threads"] >= 1 and s["rss_mb"] > 0 for s in rep["samples"])
+    assert rep["samples"][-1]["helper_pid"] > 0 and rep["samples"][-1]["helper_rss_mb"] > 20
     files = expand_parts(next((tmp_path / "logs").glob("*-part002.mcap")))
     assert len(files) >= 2 and [f["name"] for f in rep["log_files"]] == [f.name for f in files]
     seen = [s["mcap_files"] for s in rep["samples"]]  # rotated while it ran (and maybe at close)
