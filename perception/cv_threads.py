@@ -21,6 +21,23 @@ _depth = 0
 _saved = 1
 
 
+def stop_opencv_pool() -> None:
+    """Stop OpenCV's worker threads now, if whole-frame work started them (the simulator's
+    renderer, the bench's reference chain); they start again at the next parallel call that
+    may use them. The first single-threaded scope would stop them anyway, by joining them; the
+    layer stage does it before its helper process takes the other core (:mod:`perception.helper`),
+    because a join then had to wait for a pool thread to get a core: the detector took ~3 ms
+    longer per pair on this 2-core machine (docs/perception.md)."""
+    import cv2
+
+    with _lock:
+        if _depth == 0:
+            n = cv2.getNumThreads()
+            if n != 1:
+                cv2.setNumThreads(1)
+                cv2.setNumThreads(n)
+
+
 @contextmanager
 def opencv_single_threaded() -> Iterator[None]:
     """Run the block with ``cv2.setNumThreads(1)``; the previous count is restored on exit."""

@@ -29,7 +29,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from perception.blur import BlurCheck, BlurOptions, BlurVerdict, PreparedImages
-from perception.cv_threads import opencv_single_threaded
+from perception.cv_threads import opencv_single_threaded, stop_opencv_pool
 from perception.disparity import (
     CoarseMatch,
     DisparityResult,
@@ -196,6 +196,7 @@ class FusedLayerEstimator:
         ``prepare``, or with the helper unavailable, does it itself: the results are the same).
         One pair is pending at a time; an error surfaces in :meth:`estimate`."""
         if self.opt.offload == "process":
+            stop_opencv_pool()  # before the helper takes the other core (see the function)
             call = helper().call(prepare_images, pair, self.opt, keep="prep", reply=_for_caller,
                                  fallback=lambda: prepare_images(pair, self.opt), timeout_s=self.opt.offload_timeout_s)
         else:
