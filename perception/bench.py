@@ -412,15 +412,18 @@ def _score(case: BenchCase, targets: list[Any], st: dict[str, Any], cue_err: dic
 
 
 def default_chains(plan_params: Any = None, *, detections: str = "detector",
-                   reference: Sequence[str] = ("frame", "object")) -> list[Chain]:
+                   reference: Sequence[str] = ("frame", "object"), inline: bool = False) -> list[Chain]:
     """Production (R-CNN + fused) and the paper's reference chains (R-CNN + Algorithms 1-2 with
-    the paper's block matching over the whole frame, and over each object's box)."""
+    the paper's block matching over the whole frame, and over each object's box); ``inline``
+    adds production without its helper process (``offload: inline``), what the helper gains."""
     from perception.fusion import FusedLayerEstimator
     from perception.paper import PaperLayerEstimator
     from perception.rcnn import RcnnDetector
 
     det = RcnnDetector() if detections == "detector" else None
     chains = [Chain("production", det, FusedLayerEstimator(), plan_params)]
+    if inline:
+        chains.append(Chain("production-inline", det, FusedLayerEstimator({"offload": "inline"}), plan_params))
     for scope in reference:
         chains.append(Chain(f"reference-{scope}", det, PaperLayerEstimator({"block": {"scope": scope}}), plan_params))
     return chains
@@ -482,7 +485,7 @@ def run(args: argparse.Namespace, *, plan_params: Any = None) -> int:
     cases = (sim_cases(args.pairs, args.seed, blur_fraction=args.blur_fraction) if args.source == "sim"
              else synthetic_cases(args.pairs, args.seed))
     ref = {"both": ("frame", "object"), "none": ()}.get(args.reference, (args.reference,))
-    chains = default_chains(plan_params, detections=args.detections, reference=ref)
+    chains = default_chains(plan_params, detections=args.detections, reference=ref, inline=args.inline)
     rep = run_bench(cases, chains, repeats=args.repeats, stage_detail=not args.no_detail)
     print(f"source: {args.source}, detections: {args.detections}")
     print(format_report(rep))

@@ -35,5 +35,7 @@ def bench_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--reference", choices=("frame", "object", "both", "none"), default="both",
                     help="the paper's block matching over the whole frame (faithful), each object's box, both")
     ap.add_argument("--no-detail", action="store_true", help="skip the per-cue timings")
+    ap.add_argument("--inline", action="store_true",
+                    help="also time production with its helper process's work done inline (offload: inline)")
     ap.add_argument("--json", help="also write the report as JSON here")
     return ap

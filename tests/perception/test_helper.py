@@ -204,3 +204,17 @@ def test_inline_offload_starts_no_helper(monkeypatch, cases, detections):
     est = FusedLayerEstimator(FusedOptions(offload="inline"))
     assert not est.warm_up() and est.helper_events() == []
     assert _same(_run(est, cases[:1], detections[:1]), _inline(cases[:1], detections[:1]))
+
+
+def test_the_bench_times_production_with_and_without_its_helper():
+    from perception.bench import default_chains, format_report, run_bench, synthetic_cases
+
+    chains = default_chains(detections="truth", reference=(), inline=True)
+    assert [c.name for c in chains] == ["production", "production-inline"]
+    rep = run_bench(synthetic_cases(2, 3), chains, repeats=1, stage_detail=False)
+    a, b = rep["chains"]["production"], rep["chains"]["production-inline"]
+    assert a["targets"] == b["targets"] > 0
+    assert (a["decided"], a["wrong"], a["ambiguous"]) == (b["decided"], b["wrong"], b["ambiguous"])
+    assert a["raw_depth_err_mm"] == b["raw_depth_err_mm"]
+    assert a["time_ms"]["total_cpu"]["median"] > 0
+    assert "speed-up vs production-inline" in format_report(rep)
