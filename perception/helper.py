@@ -452,7 +452,10 @@ def serve(sock_fd: int, arena_fd: int, arena_bytes: int) -> None:
     view = memoryview(arena)
     req_view, rep_region = view[:arena_bytes // 2], _Region(view[arena_bytes // 2:])
     kept: dict[str, Any] = {}
-    _send(sock, _encode(("ready", os.getpid()), None))
+    try:
+        _send(sock, _encode(("ready", os.getpid()), None))
+    except OSError:  # the caller is gone already (killed while this started): quietly
+        return
     while True:
         try:
             frame = _recv(sock, None)

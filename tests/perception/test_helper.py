@@ -218,3 +218,19 @@ def test_the_bench_times_production_with_and_without_its_helper():
     assert a["raw_depth_err_mm"] == b["raw_depth_err_mm"]
     assert a["time_ms"]["total_cpu"]["median"] > 0
     assert "speed-up vs production-inline" in format_report(rep)
+
+
+def test_a_caller_killed_before_the_helper_is_ready_leaves_no_traceback():
+    code = textwrap.dedent("""
+        import os, signal
+        from perception.helper import Helper
+        h = Helper()
+        h.start()  # no waiting: killed while the helper imports
+        print(h.pid, flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    # the helper keeps the inherited stderr open: run() returns once the helper has exited too
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == -signal.SIGKILL
+    assert int(p.stdout.split()[0]) > 0
+    assert "Traceback" not in p.stderr, p.stderr
