@@ -190,6 +190,18 @@ def read_malloc_mb() -> tuple[float, float]:
     return (m.uordblks + m.hblkhd) / 1e6, m.fordblks / 1e6
 
 
+def _proc_status(pid: int | str) -> tuple[float, int]:
+    """(VmRSS in MB, Threads) of a process, from /proc/<pid>/status."""
+    rss_kb, threads = 0, 0
+    with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                rss_kb = int(line.split()[1])
+            elif line.startswith("Threads:"):
+                threads = int(line.split()[1])
+    return rss_kb / 1024.0, threads
+
+
 def read_helper_rss() -> tuple[int, float]:
     """(pid, RSS in MB) of the perception helper process; (0, 0) when it is not running."""
     from perception.helper import helper
@@ -198,26 +210,16 @@ def read_helper_rss() -> tuple[int, float]:
     if pid is None:
         return 0, 0.0
     try:
-        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return pid, int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0, 0.0
+        return pid, _proc_status(pid)[0]
+    except OSError:  # it exited meanwhile
+        return 0, 0.0
 
 
 def read_proc_self() -> tuple[float, int, int]:
     """(RSS in MB, open fds, OS threads) of this process, from /proc/self."""
-    rss_kb, threads = 0, 0
-    with open("/proc/self/status", encoding="ascii") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                rss_kb = int(line.split()[1])
-            elif line.startswith("Threads:"):
-                threads = int(line.split()[1])
+    rss, threads = _proc_status("self")
     fds = len(os.listdir("/proc/self/fd")) - 1  # the listing's own fd
-    return rss_kb / 1024.0, fds, threads
+    return rss, fds, threads
 
 
 class _Soaker:
