@@ -155,7 +155,6 @@ class _Inline:
 
     def __init__(self, fallback: Callable[[], Any]) -> None:
         self._fallback = fallback
-        self.seq = 0
         self.served = False  # the value came from the helper
 
     def result(self) -> Any:
@@ -187,11 +186,9 @@ class Helper:
     """The caller's end of the helper process (see the module docstring). Thread-safe; one per
     process (:func:`helper`)."""
 
-    def __init__(self, *, timeout_s: float = 1.0, restart_s: float = RESTART_MIN_S,
-                 command: list[str] | None = None) -> None:
+    def __init__(self, *, timeout_s: float = 1.0, restart_s: float = RESTART_MIN_S) -> None:
         self.timeout_s = timeout_s
         self._restart_s = restart_s
-        self._command = command
         self._lock = threading.RLock()
         self._proc: subprocess.Popen[bytes] | None = None
         self._sock: socket.socket | None = None
@@ -228,8 +225,8 @@ class Helper:
                 root = str(Path(__file__).resolve().parent.parent)  # the same code as the caller's
                 env = dict(os.environ)
                 env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-                cmd = self._command or [sys.executable, "-m", "perception.helper"]
-                proc = subprocess.Popen(cmd + [str(child.fileno()), str(fd), str(ARENA_BYTES)],
+                proc = subprocess.Popen([sys.executable, "-m", "perception.helper",
+                                         str(child.fileno()), str(fd), str(ARENA_BYTES)],
                                         pass_fds=(child.fileno(), fd), env=env, stdin=subprocess.DEVNULL,
                                         start_new_session=True, close_fds=True)
             except (OSError, AttributeError) as e:  # AttributeError: no memfd (not Linux)
@@ -295,10 +292,11 @@ class Helper:
         if sock is not None:
             sock.close()
         if proc is not None:
-            try:
-                proc.wait(timeout=kill_after_s) if kill_after_s > 0 else None
-            except subprocess.TimeoutExpired:
-                pass
+            if kill_after_s > 0:  # a chance to exit on its own (it sees the socket close)
+                try:
+                    proc.wait(timeout=kill_after_s)
+                except subprocess.TimeoutExpired:
+                    pass
             if proc.poll() is None:
                 proc.kill()
             try:
